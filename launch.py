@@ -1,0 +1,108 @@
+"""Run DELTA on MOTChallenge sequences: a tracker process and a learner process, side by side.
+
+    python launch.py --seq DIR [--out DIR] [--model alexnet3|vgg16] [--no-learning]
+                     [--easy-positives] [--random-negatives] [--mode deterministic|async]
+                     [--max-frames N] [--seed S] [--device auto|cpu|cuda] [--weights PATH]
+
+The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
+and applies the weights it publishes between frames. With ``--no-learning`` no learner is
+started and the pretrained descriptor is used throughout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from tracker_proc.__main__ import add_tracker_args
+
+ROOT = Path(__file__).resolve().parent
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="launch.py", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_tracker_args(p)
+    p.add_argument("--no-learning", action="store_true",
+                   help="ablation: no learner, the pretrained descriptor throughout")
+    p.add_argument("--easy-positives", action="store_true",
+                   help="ablation: anchor is the patch one frame before the positive")
+    p.add_argument("--random-negatives", action="store_true",
+                   help="ablation: negative is a random other detection of the frame")
+    p.add_argument("--record", metavar="FILE",
+                   help="record every message crossing the wire, both directions, to FILE")
+    return p.parse_args(argv)
+
+
+def _common(args: argparse.Namespace) -> list[str]:
+    flags = ["--model", args.model, "--seed", str(args.seed), "--device", args.device,
+             "--threads", str(args.threads)]
+    if args.weights:
+        flags += ["--weights", args.weights]
+    return flags
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from shared.motio import MotFormatError, find_sequences
+    from shared.weights import WeightsError, load_pretrained
+
+    try:
+        find_sequences(args.seq)  # fail on a bad path before any process starts
+        # Fetch and cache the weights once here, so the two processes never race to download.
+        load_pretrained(args.model, args.weights,
+                        log=lambda m: print(f"[launch] {m}", file=sys.stderr))
+    except (MotFormatError, WeightsError) as exc:
+        print(f"[launch] error: {exc}", file=sys.stderr)
+        return 2
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    tracker_cmd = [sys.executable, "-m", "tracker_proc", "--seq", *args.seq, "--out", args.out,
+                   "--mode", args.mode, "--lag", str(args.lag), *_common(args)]
+    if args.max_frames is not None:
+        tracker_cmd += ["--max-frames", str(args.max_frames)]
+    if args.no_learning:
+        return subprocess.call(tracker_cmd, env=env)
+
+    with tempfile.TemporaryDirectory(prefix="delta-") as tmp:
+        endpoint = f"ipc://{tmp}/learner.sock"
+        learner_cmd = [sys.executable, "-m", "learner_proc", "--endpoint", endpoint, "--once",
+                       *_common(args)]
+        if args.easy_positives:
+            learner_cmd.append("--easy-positives")
+        if args.random_negatives:
+            learner_cmd.append("--random-negatives")
+        if args.record:
+            # The tracker's socket sees every message in both directions: it records.
+            tracker_cmd += ["--record", args.record]
+        learner = subprocess.Popen(learner_cmd, env=env)
+        try:
+            rc = subprocess.call([*tracker_cmd, "--endpoint", endpoint], env=env)
+        finally:
+            _stop(learner, graceful=args.mode == "deterministic")
+    return rc
+
+
+def _stop(proc: subprocess.Popen, graceful: bool) -> None:
+    """The learner exits by itself after the tracker's bye; a stopped or stuck one is killed."""
+    try:
+        proc.wait(timeout=30 if graceful else 3)
+        return
+    except subprocess.TimeoutExpired:
+        pass
+    proc.terminate()
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # SIGKILL also ends a SIGSTOPped process
+        proc.wait()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""``python -m learner_proc``: run a learner that trackers connect to."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from shared.config import DEFAULT_ENDPOINT, LearnerConfig
+from shared.runtime import configure_torch
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m learner_proc", description=__doc__)
+    p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="ZeroMQ endpoint to bind")
+    p.add_argument("--model", default="alexnet3", choices=["alexnet3", "vgg16"])
+    p.add_argument("--weights", help="pretrained weights (.npz or torchvision .pth)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: half the cores)")
+    p.add_argument("--easy-positives", action="store_true")
+    p.add_argument("--random-negatives", action="store_true")
+    p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
+    p.add_argument("--stream-timeout", type=float, default=600.0,
+                   help="seconds of silence after which a stream is dropped")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    device = configure_torch(args.device, args.threads, args.seed)
+    from learner_proc.learner import OnlineLearner
+    from learner_proc.server import LearnerServer
+    from shared.weights import WeightsError, load_pretrained
+
+    try:
+        state = load_pretrained(args.model, args.weights,
+                                log=lambda m: print(f"[learner] {m}", file=sys.stderr))
+    except WeightsError as exc:
+        print(f"[learner] error: {exc}", file=sys.stderr)
+        return 2
+    config = LearnerConfig(easy_positives=args.easy_positives,
+                           random_negatives=args.random_negatives, seed=args.seed)
+    learner = OnlineLearner(args.model, state, config, device)
+    server = LearnerServer(learner, args.endpoint, once=args.once,
+                           stream_timeout=args.stream_timeout)
+    server.serve()
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Selective buffers: short, high-confidence tracklets grown by mutual nearest neighbours.
+
+A buffer is extended by a detection only when each is the other's nearest neighbour in
+descriptor space; a buffer that is not extended in a frame is deleted, and every detection that
+extended nothing starts a buffer. This is deliberately stricter than the tracker's association:
+the buffers feed the self-labelling, so precision matters more than recall.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Buffer:
+    """Up to ``maxlen`` consecutive patches believed to show one object (oldest first)."""
+
+    patches: deque = field(repr=False)
+    descriptor: np.ndarray = field(repr=False)  # of the newest patch
+    started: int = 0  # frame of the first patch ever added
+
+    @classmethod
+    def start(cls, patch: np.ndarray, descriptor: np.ndarray, frame: int, maxlen: int) -> Buffer:
+        return cls(deque([patch], maxlen=maxlen), descriptor, frame)
+
+    def __len__(self) -> int:
+        return len(self.patches)
+
+    @property
+    def full(self) -> bool:
+        return len(self.patches) == self.patches.maxlen
+
+
+def mutual_nearest_neighbours(dist: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs ``(row, col)`` where ``col`` is the row's nearest column and ``row`` the column's
+    nearest row. Ties go to the lowest index, so the result is deterministic."""
+    if dist.size == 0:
+        return []
+    best_col = np.argmin(dist, axis=1)
+    best_row = np.argmin(dist, axis=0)
+    return [(r, int(c)) for r, c in enumerate(best_col) if best_row[c] == r]
+
+
+def update_buffers(buffers: list[Buffer], descriptors: np.ndarray, patches: np.ndarray,
+                   frame: int, maxlen: int) -> tuple[list[Buffer], list[int]]:
+    """One frame of buffer maintenance.
+
+    Parameters
+    ----------
+    buffers : live buffers from the previous frame
+    descriptors : (N, D) unit descriptors of this frame's detections
+    patches : (N, S, S, 3) their patches
+    frame : frame number, recorded on new buffers
+    maxlen : L, the most patches a buffer holds (the oldest falls out)
+
+    Returns
+    -------
+    buffers : the new list: extended buffers (in their old order), then new ones
+    newest : for each returned buffer, the index of the detection it now ends with
+    """
+    if buffers and len(descriptors):
+        old = np.stack([b.descriptor for b in buffers]).astype(np.float64)
+        dist = 1.0 - old @ descriptors.astype(np.float64).T
+        pairs = mutual_nearest_neighbours(dist)
+    else:
+        pairs = []
+    kept: list[Buffer] = []
+    newest: list[int] = []
+    used = set()
+    for b, d in pairs:
+        buf = buffers[b]
+        buf.patches.append(patches[d])
+        buf.descriptor = descriptors[d]
+        kept.append(buf)
+        newest.append(d)
+        used.add(d)
+    for d in range(len(descriptors)):
+        if d not in used:
+            kept.append(Buffer.start(patches[d], descriptors[d], frame, maxlen))
+            newest.append(d)
+    return kept, newest

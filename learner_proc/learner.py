@@ -1,0 +1,146 @@
+"""The online learner: buffers per stream, triplets into batches, one Adam step per batch."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from learner_proc.buffers import Buffer, update_buffers
+from learner_proc.loss import cosine_triplet_loss
+from learner_proc.triplets import Triplet, mine_triplets
+from shared.config import LearnerConfig
+from shared.models import build_model, describe, embed, load_state, model_state, to_input
+
+
+@dataclass
+class StreamState:
+    """What the learner keeps for one tracker stream."""
+
+    buffers: list[Buffer] = field(default_factory=list)
+    last_frame: int | None = None
+    frames: int = 0
+    triplets: int = 0
+    gaps: int = 0
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What observing one frame did."""
+
+    triplets: int  # triplets mined from this frame
+    trained: bool  # whether a batch was completed and an optimisation step taken
+    loss: float | None = None
+
+
+class OnlineLearner:
+    """Trains one descriptor model from the frames of any number of streams.
+
+    Each stream has its own selective buffers; triplets from all streams fill one shared batch,
+    and every full batch costs one Adam step, after which it is discarded. ``version`` counts the
+    distinct weight states the learner has held: it increases on every step and every reset.
+
+    Parameters
+    ----------
+    arch : "alexnet3" or "vgg16"
+    pretrained : the state every reset returns to
+    config : LearnerConfig
+    device : where the model runs
+    learn : False observes and mines but never steps (for measurements)
+    """
+
+    def __init__(self, arch: str, pretrained: Mapping[str, np.ndarray],
+                 config: LearnerConfig | None = None, device: torch.device | str = "cpu",
+                 learn: bool = True) -> None:
+        self.arch = arch
+        self.config = config or LearnerConfig()
+        self.device = torch.device(device)
+        self.learn = learn
+        self._pretrained = {k: np.array(v, dtype=np.float32, copy=True)
+                            for k, v in pretrained.items()}
+        self.model = build_model(arch, self._pretrained).to(self.device)
+        self.streams: dict[str, StreamState] = {}
+        self.version = 0
+        self.batches = 0
+        self.losses: list[float] = []
+        self.reset(bump=False)
+
+    def reset(self, bump: bool = True) -> None:
+        """Back to the pretrained weights with a fresh optimiser and no pending triplets."""
+        load_state(self.model, self._pretrained)
+        self.model.train()
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
+        self.pending: list[Triplet] = []
+        self.rng = np.random.default_rng(self.config.seed)
+        for state in self.streams.values():
+            state.buffers = []
+        if bump:
+            self.version += 1
+
+    def stream(self, name: str) -> StreamState:
+        return self.streams.setdefault(name, StreamState())
+
+    def start_sequence(self, name: str) -> None:
+        """Forget a stream's buffers: a new sequence shares no objects with the last."""
+        self.streams[name] = StreamState()
+
+    def drop_stream(self, name: str) -> None:
+        self.streams.pop(name, None)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return model_state(self.model)
+
+    def observe(self, stream: str, frame: int, patches: np.ndarray) -> StepReport:
+        """Take in one frame of one stream; maybe take an optimisation step.
+
+        A frame number that does not follow the stream's previous one (frames dropped upstream)
+        breaks every buffer of that stream, since mutual nearest neighbours across a gap are not
+        the same evidence.
+        """
+        st = self.stream(stream)
+        if st.last_frame is not None and frame != st.last_frame + 1:
+            st.buffers = []
+            st.gaps += 1
+        st.last_frame = frame
+        st.frames += 1
+        if len(patches) == 0:
+            st.buffers = []
+            return StepReport(0, False)
+        self.model.eval()
+        descriptors = describe(self.model, patches, self.device)
+        st.buffers, newest = update_buffers(st.buffers, descriptors, patches, frame,
+                                            self.config.buffer_length)
+        mined = mine_triplets(st.buffers, newest, descriptors, patches,
+                              easy_positives=self.config.easy_positives,
+                              random_negatives=self.config.random_negatives, rng=self.rng)
+        st.triplets += len(mined)
+        if not self.learn:
+            return StepReport(len(mined), False)
+        self.pending.extend(mined)
+        trained, loss = False, None
+        # A frame can in principle complete more than one batch (many objects, small batches).
+        while len(self.pending) >= self.config.batch_size:
+            batch = self.pending[:self.config.batch_size]
+            self.pending = self.pending[self.config.batch_size:]
+            loss = self.train_step(batch)
+            trained = True
+        return StepReport(len(mined), trained, loss)
+
+    def train_step(self, batch: list[Triplet]) -> float:
+        """One Adam step on the mean cosine triplet loss of ``batch``; returns the loss."""
+        self.model.train()
+        b = len(batch)
+        patches = np.stack([t.anchor for t in batch] + [t.positive for t in batch]
+                           + [t.negative for t in batch])
+        emb = embed(self.model, to_input(patches, self.device))
+        loss = cosine_triplet_loss(emb[:b], emb[b:2 * b], emb[2 * b:], self.config.margin)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.version += 1
+        self.batches += 1
+        value = float(loss.detach().cpu())
+        self.losses.append(value)
+        return value

@@ -1,0 +1,281 @@
+"""The learner's ZeroMQ loop: validates every message, drives :class:`OnlineLearner`, answers.
+
+One ROUTER socket serves every stream. Per stream the calls must come in the order
+``hello → (seq_start → frame* → seq_end)* → bye``; anything else is answered with an
+:class:`~shared.protocol.Error` and dropped without touching any state. ``describe`` and
+``get_weights`` are allowed at any time after ``hello``.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zmq
+
+from learner_proc.learner import OnlineLearner
+from shared import protocol as P
+from shared.models import arch_spec, describe
+
+MAX_STREAMS = 64
+LOG = Callable[[str], None]
+
+
+def _stderr(line: str) -> None:
+    print(f"[learner] {line}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Session:
+    """One connected stream as the learner sees it."""
+
+    identity: bytes
+    hello: P.Hello
+    seq: str | None = None  # the sequence in progress, if any
+    last_frame: int = 0
+    last_seen: float = field(default_factory=time.monotonic)
+    loss_mark: int = 0  # index into learner.losses where the current sequence began
+
+
+class LearnerServer:
+    """Serves :class:`OnlineLearner` over one bound ROUTER socket.
+
+    Parameters
+    ----------
+    learner : the model and its buffers
+    endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
+    once : exit after the last stream says bye (how ``launch.py`` runs it)
+    stream_timeout : seconds of silence after which a stream is dropped
+    record : called with ``(direction, identity, parts)`` for every message in or out
+    """
+
+    def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
+                 stream_timeout: float = 600.0, log: LOG = _stderr,
+                 record: Callable[[str, bytes, list], None] | None = None,
+                 context: zmq.Context | None = None) -> None:
+        self.learner = learner
+        self.spec = arch_spec(learner.arch)
+        self.once = once
+        self.stream_timeout = stream_timeout
+        self.log = log
+        self.record = record
+        self.ctx = context or zmq.Context.instance()
+        self.sock = self.ctx.socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # unreachable peers raise, not vanish
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.SNDHWM, 1000)
+        self.sock.setsockopt(zmq.RCVHWM, 64)
+        self.sock.setsockopt(zmq.MAXMSGSIZE, 1 << 30)
+        self.sock.bind(endpoint)
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.sessions: dict[bytes, Session] = {}
+        self.errors = 0
+        self.dropped_sends = 0
+        self._stop = False
+        self._served_any = False
+        self._weights: tuple[int, P.Weights, list] | None = None
+
+    # ---------------------------------------------------------------- loop
+
+    def stop(self, *_: object) -> None:
+        self._stop = True
+
+    def serve(self) -> None:
+        """Run until stopped (SIGTERM/SIGINT, or the last stream's bye with ``once``)."""
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                signal.signal(sig, self.stop)
+            except ValueError:  # not the main thread (tests run servers in threads)
+                pass
+        self.log(f"serving {self.learner.arch} on {self.endpoint}")
+        poller = zmq.Poller()
+        poller.register(self.sock, zmq.POLLIN)
+        while not self._stop:
+            if not poller.poll(200):
+                self._expire_silent()
+                continue
+            parts = self.sock.recv_multipart(copy=False)
+            self.handle(parts[0].bytes, parts[1:])
+            if self.once and self._served_any and not self.sessions:
+                break
+        self.sock.close(0)
+        self.log(f"stopped: version {self.learner.version}, {self.learner.batches} batches, "
+                 f"{self.errors} refused messages")
+
+    def _expire_silent(self) -> None:
+        now = time.monotonic()
+        for ident, s in list(self.sessions.items()):
+            if now - s.last_seen > self.stream_timeout:
+                self.log(f"stream {s.hello.stream!r} silent for {self.stream_timeout:.0f}s: dropped")
+                self._close(ident)
+
+    # ---------------------------------------------------------------- sending
+
+    def send(self, identity: bytes, msg: P.Message | list) -> None:
+        parts = msg if isinstance(msg, list) else P.encode(msg)
+        if self.record:
+            self.record("out", identity, parts)
+        try:
+            self.sock.send_multipart([identity, *parts], copy=False, flags=zmq.NOBLOCK)
+        except zmq.Again:
+            self.dropped_sends += 1
+        except zmq.ZMQError as exc:  # EHOSTUNREACH: the peer is gone
+            if exc.errno != zmq.EHOSTUNREACH:
+                raise
+            self.dropped_sends += 1
+            self._close(identity)
+
+    def refuse(self, identity: bytes, code: str, message: str, about: str) -> None:
+        self.errors += 1
+        self.log(f"refused {about or 'message'}: {message}")
+        self.send(identity, P.Error(code=code, message=message, about=about))
+
+    def _current_weights(self, stream: str = "", seq: str = "", frame: int = 0,
+                         ) -> tuple[P.Weights, list]:
+        """The current weights, encoded once per version however many streams receive them;
+        ``stream, seq, frame`` name what produced them when this is the first encoding."""
+        if self._weights is None or self._weights[0] != self.learner.version:
+            msg = P.weights_message(self.learner.arch, self.learner.version, self.learner.state(),
+                                    stream=stream, seq=seq, frame=frame)
+            self._weights = (self.learner.version, msg, P.encode(msg))
+        return self._weights[1], self._weights[2]
+
+    def weights_parts(self) -> list:
+        return self._current_weights()[1]
+
+    def weights_digest(self) -> str:
+        return self._current_weights()[0].digest
+
+    def publish(self, stream: str = "", seq: str = "", frame: int = 0) -> None:
+        parts = self._current_weights(stream, seq, frame)[1]
+        for ident, s in list(self.sessions.items()):
+            if s.hello.weights:
+                self.send(ident, parts)
+
+    # ---------------------------------------------------------------- handling
+
+    def handle(self, identity: bytes, parts: list) -> None:
+        """Decode, validate and act on one message; never raises for a bad message."""
+        if self.record:
+            self.record("in", identity, parts)
+        try:
+            msg = P.decode(parts)
+        except P.ProtocolError as exc:
+            self.refuse(identity, "bad_message", str(exc), "")
+            return
+        session = self.sessions.get(identity)
+        if session is not None:
+            session.last_seen = time.monotonic()
+        try:
+            self._dispatch(identity, session, msg)
+        except P.ProtocolError as exc:
+            self.refuse(identity, "bad_call", str(exc), msg.TYPE)
+        except Exception as exc:  # a bug must not take the learner down with every stream
+            self.log(traceback.format_exc())
+            self.refuse(identity, "internal", f"{type(exc).__name__}: {exc}", msg.TYPE)
+
+    def _dispatch(self, identity: bytes, session: Session | None, msg: P.Message) -> None:
+        if isinstance(msg, P.Hello):
+            self._hello(identity, session, msg)
+            return
+        if session is None:
+            raise P.ProtocolError(f"{msg.TYPE} before hello")
+        if getattr(msg, "stream", session.hello.stream) != session.hello.stream:
+            raise P.ProtocolError(f"{msg.TYPE}: stream {msg.stream!r} is not this connection's "
+                                  f"stream {session.hello.stream!r}")
+        if isinstance(msg, P.SeqStart):
+            self._seq_start(identity, session, msg)
+        elif isinstance(msg, P.Frame):
+            self._frame(identity, session, msg)
+        elif isinstance(msg, P.SeqEnd):
+            self._seq_end(identity, session, msg)
+        elif isinstance(msg, P.Describe):
+            self._check_patches(msg.patches, msg.TYPE)
+            d = describe(self.learner.model.eval(), msg.patches, self.learner.device)
+            self.send(identity, P.Descriptors(stream=session.hello.stream, request=msg.request,
+                                              model_version=self.learner.version,
+                                              descriptors=d.reshape(len(msg.patches), -1)))
+        elif isinstance(msg, P.GetWeights):
+            self.send(identity, self.weights_parts())
+        elif isinstance(msg, P.Bye):
+            self._close(identity)
+        else:
+            raise P.ProtocolError(f"{msg.TYPE} is sent by the learner, not to it")
+
+    def _hello(self, identity: bytes, session: Session | None, msg: P.Hello) -> None:
+        if session is not None:
+            raise P.ProtocolError("hello: this connection already said hello")
+        if msg.model != self.learner.arch:
+            raise P.ProtocolError(f"hello: this learner serves {self.learner.arch!r}, "
+                                  f"not {msg.model!r}")
+        if msg.patch_size != self.spec.patch_size or msg.norm != self.spec.norm:
+            raise P.ProtocolError(f"hello: {msg.model} takes {self.spec.patch_size}px patches "
+                                  f"with {self.spec.norm!r} normalisation, not "
+                                  f"{msg.patch_size}px {msg.norm!r}")
+        if any(s.hello.stream == msg.stream for s in self.sessions.values()):
+            raise P.ProtocolError(f"hello: stream {msg.stream!r} is already connected")
+        if len(self.sessions) >= MAX_STREAMS:
+            raise P.ProtocolError(f"hello: already serving {MAX_STREAMS} streams")
+        self.sessions[identity] = Session(identity, msg)
+        self._served_any = True
+        self.log(f"stream {msg.stream!r} connected")
+        self.send(identity, P.Welcome(
+            stream=msg.stream, model=self.learner.arch, patch_size=self.spec.patch_size,
+            norm=self.spec.norm, model_version=self.learner.version,
+            digest=self.weights_digest(),
+            batch_size=self.learner.config.batch_size,
+            buffer_length=self.learner.config.buffer_length))
+
+    def _seq_start(self, identity: bytes, s: Session, msg: P.SeqStart) -> None:
+        if s.seq is not None:
+            raise P.ProtocolError(f"seq_start: sequence {s.seq!r} has not ended")
+        s.seq, s.last_frame = msg.seq, 0
+        self.learner.start_sequence(s.hello.stream)
+        if msg.reset:
+            self.learner.reset()
+            self.publish(s.hello.stream, msg.seq, 0)
+        s.loss_mark = len(self.learner.losses)
+        self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=0,
+                                  model_version=self.learner.version))
+
+    def _check_patches(self, patches, about: str) -> None:
+        if len(patches) and patches.shape[1] != self.spec.patch_size:
+            raise P.ProtocolError(f"{about}: patches are {patches.shape[1]}px, "
+                                  f"{self.learner.arch} takes {self.spec.patch_size}px")
+
+    def _frame(self, identity: bytes, s: Session, msg: P.Frame) -> None:
+        if s.seq is None or msg.seq != s.seq:
+            raise P.ProtocolError(f"frame: sequence {msg.seq!r} was not started on this stream")
+        if msg.frame <= s.last_frame:
+            raise P.ProtocolError(f"frame: frame {msg.frame} does not follow frame {s.last_frame}")
+        self._check_patches(msg.patches, "frame")
+        s.last_frame = msg.frame
+        if s.hello.learn:
+            report = self.learner.observe(s.hello.stream, msg.frame, msg.patches)
+            if report.trained:
+                self.publish(s.hello.stream, msg.seq, msg.frame)
+        self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=msg.frame,
+                                  model_version=self.learner.version))
+
+    def _seq_end(self, identity: bytes, s: Session, msg: P.SeqEnd) -> None:
+        if s.seq is None or msg.seq != s.seq:
+            raise P.ProtocolError(f"seq_end: sequence {msg.seq!r} was not started on this stream")
+        st = self.learner.stream(s.hello.stream)
+        losses = self.learner.losses[s.loss_mark:]
+        self.send(identity, P.SeqDone(stream=s.hello.stream, seq=msg.seq, frames=st.frames,
+                                      triplets=st.triplets, batches=len(losses),
+                                      model_version=self.learner.version, losses=losses))
+        self.log(f"{s.hello.stream}/{msg.seq}: {st.frames} frames, {st.triplets} triplets, "
+                 f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}")
+        s.seq = None
+        self.learner.start_sequence(s.hello.stream)
+
+    def _close(self, identity: bytes) -> None:
+        s = self.sessions.pop(identity, None)
+        if s is not None:
+            self.learner.drop_stream(s.hello.stream)
+            self.log(f"stream {s.hello.stream!r} closed")

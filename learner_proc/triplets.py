@@ -1,0 +1,58 @@
+"""Self-labelled triplet mining from full selective buffers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from learner_proc.buffers import Buffer
+
+
+@dataclass(frozen=True)
+class Triplet:
+    """Three patches: ``anchor`` and ``positive`` show one object, ``negative`` another."""
+
+    anchor: np.ndarray
+    positive: np.ndarray
+    negative: np.ndarray
+
+
+def mine_triplets(buffers: list[Buffer], newest: list[int], descriptors: np.ndarray,
+                  patches: np.ndarray, *, easy_positives: bool = False,
+                  random_negatives: bool = False,
+                  rng: np.random.Generator | None = None) -> list[Triplet]:
+    """One triplet per full buffer, taken right after this frame's update.
+
+    Parameters
+    ----------
+    buffers, newest : as returned by :func:`~learner_proc.buffers.update_buffers`
+    descriptors, patches : this frame's detections
+    easy_positives : anchor is the patch one frame before the positive, not the oldest
+    random_negatives : negative drawn uniformly from the frame's other detections (needs ``rng``)
+        instead of the one nearest to the positive
+
+    A triplet needs a second detection in the positive's frame; without one the buffer yields
+    nothing this frame.
+    """
+    n = len(descriptors)
+    if n < 2:
+        return []
+    if random_negatives and rng is None:
+        raise ValueError("random_negatives needs an rng")
+    triplets = []
+    dist = None
+    for buf, pos in zip(buffers, newest, strict=True):
+        if not buf.full:
+            continue
+        others = [i for i in range(n) if i != pos]
+        if random_negatives:
+            neg = others[int(rng.integers(len(others)))]
+        else:
+            if dist is None:
+                d64 = descriptors.astype(np.float64)
+                dist = 1.0 - d64 @ d64.T
+            neg = others[int(np.argmin(dist[pos, others]))]
+        anchor = buf.patches[-2] if easy_positives else buf.patches[0]
+        triplets.append(Triplet(anchor, patches[pos], patches[neg]))
+    return triplets

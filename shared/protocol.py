@@ -1,0 +1,460 @@
+"""The DELTA wire protocol: message types, their encoding, validation and versioning.
+
+Both processes, and any external tracker, speak this over one ZeroMQ ROUTER (learner, binds) /
+DEALER (each tracker, connects) pair. Every message is a multipart ZeroMQ message whose first part
+is a msgpack map (the *header*) and whose further parts are raw little-endian buffers. Nothing on
+the wire is ever pickled. ``docs/PROTOCOL.md`` is the normative description; this module is its
+reference implementation and must stay in step with it.
+
+Decoding is strict: :func:`decode` either returns a typed message or raises
+:class:`ProtocolError` saying what is wrong, so a bad message can be answered and dropped without
+touching any state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Union
+
+import msgpack
+import numpy as np
+
+from shared.digest import state_digest
+
+PROTOCOL_VERSION = 1
+
+# Limits a peer may rely on; anything beyond them is refused with an error, not processed.
+MAX_HEADER_BYTES = 1 << 20
+MAX_PATCHES = 512
+MAX_PATCH_SIDE = 512
+MAX_TENSORS = 64
+MAX_TENSOR_BYTES = 1 << 28
+MAX_NAME_LEN = 128
+
+# Bytes-like parts as pyzmq hands them over (bytes, memoryview, zmq.Frame exposes .buffer).
+Part = Any
+
+
+class ProtocolError(ValueError):
+    """A message does not follow the protocol; ``str(error)`` says what is wrong."""
+
+
+# --------------------------------------------------------------------------------------------
+# Messages
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Hello:
+    """Tracker → learner, first message of a stream: who it is and what it will send."""
+
+    TYPE: ClassVar[str] = "hello"
+    stream: str
+    model: str
+    patch_size: int
+    norm: str = "imagenet"
+    learn: bool = True
+    weights: bool = True  # whether the stream wants weight updates pushed to it
+
+
+@dataclass(frozen=True)
+class Welcome:
+    """Learner → tracker, answer to :class:`Hello`: the model the learner serves right now."""
+
+    TYPE: ClassVar[str] = "welcome"
+    stream: str
+    model: str
+    patch_size: int
+    norm: str
+    model_version: int
+    digest: str
+    batch_size: int
+    buffer_length: int
+
+
+@dataclass(frozen=True)
+class SeqStart:
+    """Tracker → learner: a sequence begins on this stream; ``reset`` restores pretrained weights."""
+
+    TYPE: ClassVar[str] = "seq_start"
+    stream: str
+    seq: str
+    reset: bool = True
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Tracker → learner: every patch of one frame, in detection order.
+
+    ``patches`` is ``(N, S, S, 3)`` uint8 RGB, travelling as one raw buffer; ``boxes`` is
+    ``(N, 4)`` ``x, y, w, h`` in 1-based pixels of the source frame (informational).
+    """
+
+    TYPE: ClassVar[str] = "frame"
+    stream: str
+    seq: str
+    frame: int
+    boxes: np.ndarray = field(repr=False)
+    patches: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Learner → tracker: frame ``frame`` is fully processed; the model is at ``model_version``.
+
+    Every :class:`Weights` message up to ``model_version`` was sent before this on the same pipe.
+    """
+
+    TYPE: ClassVar[str] = "ack"
+    stream: str
+    seq: str
+    frame: int
+    model_version: int
+
+
+@dataclass(frozen=True)
+class SeqEnd:
+    """Tracker → learner: the sequence is over after ``frames`` frames."""
+
+    TYPE: ClassVar[str] = "seq_end"
+    stream: str
+    seq: str
+    frames: int
+
+
+@dataclass(frozen=True)
+class SeqDone:
+    """Learner → tracker, answer to :class:`SeqEnd`: what the learner did with the sequence."""
+
+    TYPE: ClassVar[str] = "seq_done"
+    stream: str
+    seq: str
+    frames: int
+    triplets: int
+    batches: int
+    model_version: int
+    losses: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Learner → tracker: a full set of descriptor weights.
+
+    ``trained_through`` names the stream, sequence and frame whose processing produced them;
+    ``digest`` is :func:`shared.digest.state_digest` of ``tensors``.
+    """
+
+    TYPE: ClassVar[str] = "weights"
+    model: str
+    version: int
+    digest: str
+    tensors: dict[str, np.ndarray] = field(repr=False)
+    stream: str = ""
+    seq: str = ""
+    frame: int = 0
+
+
+@dataclass(frozen=True)
+class GetWeights:
+    """Any peer → learner: send me the current weights (how a late joiner catches up)."""
+
+    TYPE: ClassVar[str] = "get_weights"
+    stream: str
+
+
+@dataclass(frozen=True)
+class Describe:
+    """Client → learner: describe these patches with the current weights (descriptor service)."""
+
+    TYPE: ClassVar[str] = "describe"
+    stream: str
+    request: int
+    patches: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class Descriptors:
+    """Learner → client, answer to :class:`Describe`: ``(N, D)`` float32, L2-normalised rows."""
+
+    TYPE: ClassVar[str] = "descriptors"
+    stream: str
+    request: int
+    model_version: int
+    descriptors: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class Bye:
+    """Tracker → learner: the stream is finished; its state may be dropped."""
+
+    TYPE: ClassVar[str] = "bye"
+    stream: str
+
+
+@dataclass(frozen=True)
+class Error:
+    """Learner → client: the message ``about`` was refused and dropped; ``message`` says why."""
+
+    TYPE: ClassVar[str] = "error"
+    code: str
+    message: str
+    about: str = ""
+
+
+Message = Union[
+    Hello, Welcome, SeqStart, Frame, Ack, SeqEnd, SeqDone, Weights, GetWeights, Describe,
+    Descriptors, Bye, Error,
+]
+MESSAGE_TYPES: dict[str, type] = {
+    cls.TYPE: cls
+    for cls in (Hello, Welcome, SeqStart, Frame, Ack, SeqEnd, SeqDone, Weights, GetWeights,
+                Describe, Descriptors, Bye, Error)
+}
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding
+# --------------------------------------------------------------------------------------------
+
+
+def _header(msg: Message, **fields: Any) -> bytes:
+    return msgpack.packb({"v": PROTOCOL_VERSION, "type": msg.TYPE, **fields}, use_bin_type=True)
+
+
+def _le(arr: np.ndarray, dtype: str) -> np.ndarray:
+    """C-contiguous little-endian copy only when needed, so most sends are zero-copy."""
+    return np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<"))
+
+
+def encode(msg: Message) -> list[Part]:
+    """Encode a message as multipart parts: a msgpack header, then raw buffers.
+
+    Buffers are returned as numpy arrays, which pyzmq sends without copying (``copy=False``).
+    """
+    if isinstance(msg, Frame):
+        patches = _le(msg.patches, "u1")
+        boxes = np.asarray(msg.boxes, dtype=np.float64).reshape(-1, 4)
+        n, s = (patches.shape[0], patches.shape[1]) if patches.ndim == 4 else (0, 0)
+        head = _header(msg, stream=msg.stream, seq=msg.seq, frame=int(msg.frame), count=int(n),
+                       patch_size=int(s), boxes=boxes.ravel().tolist())
+        return [head, patches]
+    if isinstance(msg, Describe):
+        patches = _le(msg.patches, "u1")
+        n, s = (patches.shape[0], patches.shape[1]) if patches.ndim == 4 else (0, 0)
+        head = _header(msg, stream=msg.stream, request=int(msg.request), count=int(n),
+                       patch_size=int(s))
+        return [head, patches]
+    if isinstance(msg, Descriptors):
+        d = _le(msg.descriptors, "f4")
+        head = _header(msg, stream=msg.stream, request=int(msg.request),
+                       model_version=int(msg.model_version), count=int(d.shape[0]),
+                       dim=int(d.shape[1]) if d.ndim == 2 else 0)
+        return [head, d]
+    if isinstance(msg, Weights):
+        names = sorted(msg.tensors)
+        arrays = [np.ascontiguousarray(msg.tensors[k]) for k in names]
+        arrays = [a.astype(a.dtype.newbyteorder("<"), copy=False) for a in arrays]
+        specs = [{"name": k, "dtype": a.dtype.str, "shape": list(a.shape)}
+                 for k, a in zip(names, arrays, strict=True)]
+        head = _header(msg, model=msg.model, version=int(msg.version), digest=msg.digest,
+                       tensors=specs, stream=msg.stream, seq=msg.seq, frame=int(msg.frame))
+        return [head, *arrays]
+    fields = {k: getattr(msg, k) for k in msg.__dataclass_fields__}
+    return [_header(msg, **fields)]
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding and validation
+# --------------------------------------------------------------------------------------------
+
+
+def _buf(part: Part) -> memoryview:
+    """A read-only view of a part without copying (zmq.Frame, bytes or memoryview)."""
+    return memoryview(getattr(part, "buffer", part)).cast("B")
+
+
+def _get(h: Mapping[str, Any], key: str, kind: type | tuple[type, ...], *, default: Any = ...,
+         ) -> Any:
+    if key not in h:
+        if default is not ...:
+            return default
+        raise ProtocolError(f"{h['type']}: missing field '{key}'")
+    value = h[key]
+    # bool is an int subclass: a bool where an int is asked for is a type error, not 1 or 0.
+    if kind is int and isinstance(value, bool):
+        raise ProtocolError(f"{h['type']}: field '{key}' must be int, got bool")
+    if not isinstance(value, kind):
+        want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+        raise ProtocolError(f"{h['type']}: field '{key}' must be {want}, got {type(value).__name__}")
+    return value
+
+
+def _name(h: Mapping[str, Any], key: str, *, allow_empty: bool = False) -> str:
+    value = _get(h, key, str, default="" if allow_empty else ...)
+    if len(value) > MAX_NAME_LEN or (not value and not allow_empty):
+        raise ProtocolError(f"{h['type']}: field '{key}' must be 1 to {MAX_NAME_LEN} characters")
+    return value
+
+
+def _nonneg(h: Mapping[str, Any], key: str, *, upper: int = 2**53) -> int:
+    value = _get(h, key, int)
+    if not 0 <= value <= upper:
+        raise ProtocolError(f"{h['type']}: field '{key}' out of range 0..{upper}: {value}")
+    return value
+
+
+def _patches(h: Mapping[str, Any], parts: Sequence[Part]) -> np.ndarray:
+    count = _nonneg(h, "count", upper=MAX_PATCHES)
+    side = _nonneg(h, "patch_size", upper=MAX_PATCH_SIDE)
+    if len(parts) != 1:
+        raise ProtocolError(f"{h['type']}: expected 1 patch buffer after the header, got {len(parts)}")
+    buf = _buf(parts[0])
+    expected = count * side * side * 3
+    if buf.nbytes != expected:
+        raise ProtocolError(
+            f"{h['type']}: patch buffer has {buf.nbytes} bytes, {count} patches of "
+            f"{side}x{side}x3 need {expected}")
+    if count and not side:
+        raise ProtocolError(f"{h['type']}: patch_size must be positive")
+    return np.frombuffer(buf, dtype=np.uint8).reshape(count, side, side, 3)
+
+
+def _float_list(h: Mapping[str, Any], key: str, length: int) -> np.ndarray:
+    values = _get(h, key, list)
+    if len(values) != length:
+        raise ProtocolError(f"{h['type']}: field '{key}' must hold {length} numbers, got {len(values)}")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        raise ProtocolError(f"{h['type']}: field '{key}' must hold numbers only")
+    arr = np.asarray(values, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ProtocolError(f"{h['type']}: field '{key}' holds a non-finite number")
+    return arr
+
+
+_DTYPES = {"<f4", "<f2", "<f8", "<i8", "<i4", "|u1", "<u2"}
+
+
+def _weights(h: Mapping[str, Any], parts: Sequence[Part]) -> Weights:
+    specs = _get(h, "tensors", list)
+    if len(specs) > MAX_TENSORS:
+        raise ProtocolError(f"weights: more than {MAX_TENSORS} tensors")
+    if len(parts) != len(specs):
+        raise ProtocolError(f"weights: {len(specs)} tensors announced, {len(parts)} buffers sent")
+    tensors: dict[str, np.ndarray] = {}
+    for spec, part in zip(specs, parts, strict=True):
+        if not isinstance(spec, dict):
+            raise ProtocolError("weights: each tensor spec must be a map")
+        spec = {"type": "weights", **spec}
+        name = _name(spec, "name")
+        dtype = _get(spec, "dtype", str)
+        shape = _get(spec, "shape", list)
+        if dtype not in _DTYPES:
+            raise ProtocolError(f"weights: tensor '{name}' has unsupported dtype {dtype!r}")
+        if len(shape) > 8 or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d
+                                     for d in shape):
+            raise ProtocolError(f"weights: tensor '{name}' has a bad shape {shape!r}")
+        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        buf = _buf(part)
+        if nbytes > MAX_TENSOR_BYTES or buf.nbytes != nbytes:
+            raise ProtocolError(f"weights: tensor '{name}' has {buf.nbytes} bytes, shape {shape} "
+                                f"of {dtype} needs {nbytes}")
+        if name in tensors:
+            raise ProtocolError(f"weights: tensor '{name}' appears twice")
+        tensors[name] = np.frombuffer(buf, dtype=np.dtype(dtype)).reshape(shape)
+    digest = _get(h, "digest", str)
+    if state_digest(tensors) != digest:
+        raise ProtocolError("weights: digest does not match the tensors")
+    return Weights(model=_name(h, "model"), version=_nonneg(h, "version"), digest=digest,
+                   tensors=tensors, stream=_name(h, "stream", allow_empty=True),
+                   seq=_name(h, "seq", allow_empty=True), frame=_nonneg(h, "frame"))
+
+
+def decode(parts: Sequence[Part]) -> Message:
+    """Decode and validate one multipart message (without the ROUTER identity part).
+
+    Raises
+    ------
+    ProtocolError
+        Whatever is wrong: not msgpack, wrong protocol version, unknown type, a missing or
+        mistyped field, a buffer whose size does not match its announced shape, a limit exceeded.
+    """
+    if not parts:
+        raise ProtocolError("empty message")
+    raw = _buf(parts[0])
+    if raw.nbytes > MAX_HEADER_BYTES:
+        raise ProtocolError(f"header is {raw.nbytes} bytes, limit {MAX_HEADER_BYTES}")
+    try:
+        h = msgpack.unpackb(raw, raw=False, strict_map_key=True, max_bin_len=0,
+                            max_ext_len=0)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise ProtocolError(f"header is not valid msgpack: {type(exc).__name__}: {exc}") from None
+    if not isinstance(h, dict):
+        raise ProtocolError(f"header must be a msgpack map, got {type(h).__name__}")
+    if h.get("v") != PROTOCOL_VERSION or isinstance(h.get("v"), bool):
+        raise ProtocolError(f"unsupported protocol version {h.get('v')!r}, "
+                            f"this peer speaks {PROTOCOL_VERSION}")
+    kind = h.get("type")
+    if not isinstance(kind, str) or kind not in MESSAGE_TYPES:
+        raise ProtocolError(f"unknown message type {kind!r}")
+    rest = parts[1:]
+    if kind not in ("frame", "describe", "descriptors", "weights") and rest:
+        raise ProtocolError(f"{kind}: takes no buffers, got {len(rest)}")
+
+    if kind == "hello":
+        return Hello(stream=_name(h, "stream"), model=_name(h, "model"),
+                     patch_size=_nonneg(h, "patch_size", upper=MAX_PATCH_SIDE),
+                     norm=_name(h, "norm"), learn=_get(h, "learn", bool, default=True),
+                     weights=_get(h, "weights", bool, default=True))
+    if kind == "welcome":
+        return Welcome(stream=_name(h, "stream"), model=_name(h, "model"),
+                       patch_size=_nonneg(h, "patch_size"), norm=_name(h, "norm"),
+                       model_version=_nonneg(h, "model_version"), digest=_get(h, "digest", str),
+                       batch_size=_nonneg(h, "batch_size"),
+                       buffer_length=_nonneg(h, "buffer_length"))
+    if kind == "seq_start":
+        return SeqStart(stream=_name(h, "stream"), seq=_name(h, "seq"),
+                        reset=_get(h, "reset", bool, default=True))
+    if kind == "frame":
+        patches = _patches(h, rest)
+        boxes = _float_list(h, "boxes", 4 * patches.shape[0]).reshape(-1, 4)
+        return Frame(stream=_name(h, "stream"), seq=_name(h, "seq"),
+                     frame=_nonneg(h, "frame"), boxes=boxes, patches=patches)
+    if kind == "ack":
+        return Ack(stream=_name(h, "stream"), seq=_name(h, "seq"), frame=_nonneg(h, "frame"),
+                   model_version=_nonneg(h, "model_version"))
+    if kind == "seq_end":
+        return SeqEnd(stream=_name(h, "stream"), seq=_name(h, "seq"), frames=_nonneg(h, "frames"))
+    if kind == "seq_done":
+        losses = _get(h, "losses", list, default=[])
+        return SeqDone(stream=_name(h, "stream"), seq=_name(h, "seq"),
+                       frames=_nonneg(h, "frames"), triplets=_nonneg(h, "triplets"),
+                       batches=_nonneg(h, "batches"), model_version=_nonneg(h, "model_version"),
+                       losses=[float(x) for x in _float_list({**h, "losses": losses}, "losses",
+                                                             len(losses))])
+    if kind == "weights":
+        return _weights(h, rest)
+    if kind == "get_weights":
+        return GetWeights(stream=_name(h, "stream"))
+    if kind == "describe":
+        return Describe(stream=_name(h, "stream"), request=_nonneg(h, "request"),
+                        patches=_patches(h, rest))
+    if kind == "descriptors":
+        count, dim = _nonneg(h, "count", upper=MAX_PATCHES), _nonneg(h, "dim", upper=1 << 20)
+        if len(rest) != 1 or _buf(rest[0]).nbytes != count * dim * 4:
+            raise ProtocolError(f"descriptors: expected one buffer of {count}x{dim} float32")
+        d = np.frombuffer(_buf(rest[0]), dtype="<f4").reshape(count, dim)
+        return Descriptors(stream=_name(h, "stream"), request=_nonneg(h, "request"),
+                           model_version=_nonneg(h, "model_version"), descriptors=d)
+    if kind == "bye":
+        return Bye(stream=_name(h, "stream"))
+    return Error(code=_name(h, "code"), message=_get(h, "message", str),
+                 about=_get(h, "about", str, default=""))
+
+
+def weights_message(model: str, version: int, tensors: Mapping[str, np.ndarray], *,
+                    stream: str = "", seq: str = "", frame: int = 0) -> Weights:
+    """Build a :class:`Weights` message, computing the digest."""
+    tensors = dict(tensors)
+    return Weights(model=model, version=version, digest=state_digest(tensors), tensors=tensors,
+                   stream=stream, seq=seq, frame=frame)

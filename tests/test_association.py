@@ -1,0 +1,99 @@
+import numpy as np
+import pytest
+
+from shared.config import TrackerConfig
+from tracker_proc.association import cosine_distance, min_cost_matching
+from tracker_proc.tracker import Tracker
+
+
+def unit(*rows):
+    a = np.asarray(rows, dtype=np.float32)
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def test_cosine_distance_values():
+    a = unit([1, 0], [0, 1])
+    b = unit([1, 0], [-1, 0], [1, 1])
+    d = cosine_distance(a, b)
+    np.testing.assert_allclose(d, [[0, 2, 1 - np.sqrt(0.5)], [1, 1, 1 - np.sqrt(0.5)]], atol=1e-6)
+    assert cosine_distance(a, np.zeros((0, 2))).shape == (2, 0)
+
+
+def test_hungarian_is_global_not_greedy():
+    # Greedy would take (0,0)=0.1 and leave row 1 with 0.9; the optimum is 0.2 + 0.2.
+    cost = np.array([[0.1, 0.2], [0.2, 0.9]])
+    matches, ur, uc = min_cost_matching(cost, max_cost=0.59)
+    assert matches == [(0, 1), (1, 0)] and ur == [] and uc == []
+
+
+def test_matches_over_threshold_are_discarded_after_assignment():
+    cost = np.array([[0.58, 0.95], [0.95, 0.60]])
+    matches, ur, uc = min_cost_matching(cost, max_cost=0.59)
+    assert matches == [(0, 0)]
+    assert ur == [1] and uc == [1]
+
+
+def test_threshold_is_inclusive():
+    matches, _, _ = min_cost_matching(np.array([[0.59]]), max_cost=0.59)
+    assert matches == [(0, 0)]
+
+
+def step(tr, frame, descs):
+    d = unit(*descs) if descs else np.zeros((0, 2), dtype=np.float32)
+    boxes = np.tile([1.0, 1.0, 10.0, 20.0], (len(d), 1))
+    patches = np.zeros((len(d), 4, 4, 3), dtype=np.uint8)
+    return tr.update(frame, boxes, d, patches)
+
+
+def test_unmatched_detections_start_tracks_and_matches_keep_ids():
+    tr = Tracker()
+    assert step(tr, 1, [[1, 0], [0, 1]]) == [1, 2]
+    assert step(tr, 2, [[0, 1], [1, 0.05]]) == [2, 1]
+    assert step(tr, 3, [[-1, 0]]) == [3]  # too far from both (distance >= 1)
+
+
+def test_track_survives_one_miss_and_ends_after_two():
+    tr = Tracker()
+    step(tr, 1, [[1, 0]])
+    step(tr, 2, [])  # first miss: still live
+    assert [t.track_id for t in tr.live] == [1]
+    assert step(tr, 3, [[1, 0]]) == [1]
+    step(tr, 4, [])
+    step(tr, 5, [])  # second consecutive miss: ended
+    assert tr.live == []
+    assert step(tr, 6, [[1, 0]]) == [2]
+
+
+def test_matching_uses_most_recent_patch():
+    tr = Tracker()
+    step(tr, 1, [[1, 0]])
+    # Drift in small steps: each is close to the previous patch, the last far from the first.
+    angles = np.linspace(0, np.pi / 2, 8)
+    for f, a in enumerate(angles[1:], start=2):
+        assert step(tr, f, [[np.cos(a), np.sin(a)]]) == [1]
+
+
+def test_short_tracks_are_erased_from_results():
+    tr = Tracker(TrackerConfig(min_length=3))
+    step(tr, 1, [[1, 0], [0, 1]])
+    step(tr, 2, [[1, 0]])
+    step(tr, 3, [[1, 0]])
+    rows = tr.results()
+    assert {r[1] for r in rows} == {1}
+    assert [r[0] for r in rows] == [1, 2, 3]
+
+
+def test_redescribe_replaces_live_descriptors():
+    tr = Tracker()
+    step(tr, 1, [[1, 0]])
+    tr.redescribe(lambda patches: unit(*[[0, 1]] * len(patches)))
+    assert step(tr, 2, [[0, 1]]) == [1]
+
+
+@pytest.mark.parametrize("n_tracks,n_dets", [(0, 3), (3, 0), (2, 5), (5, 2)])
+def test_matching_shapes(n_tracks, n_dets):
+    rng = np.random.default_rng(0)
+    cost = rng.random((n_tracks, n_dets))
+    matches, ur, uc = min_cost_matching(cost, 1.0)
+    assert len(matches) == min(n_tracks, n_dets)
+    assert len(matches) + len(ur) == n_tracks and len(matches) + len(uc) == n_dets

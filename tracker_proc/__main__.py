@@ -1,0 +1,129 @@
+"""``python -m tracker_proc``: track MOTChallenge sequences, optionally learning online."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from shared.config import TrackerConfig
+from shared.runtime import configure_torch
+
+
+def add_tracker_args(p: argparse.ArgumentParser) -> None:
+    """Flags shared by ``python -m tracker_proc`` and ``launch.py``."""
+    p.add_argument("--seq", nargs="+", action="extend", required=True, metavar="DIR",
+                   help="MOTChallenge sequence folder(s), or folder(s) of sequences; run one "
+                        "after the other, the model reset to pretrained before each")
+    p.add_argument("--out", default="out", metavar="DIR",
+                   help="where <sequence>.txt (and .metrics.json, .run.json) go (default: out)")
+    p.add_argument("--model", default="alexnet3", choices=["alexnet3", "vgg16"],
+                   help="descriptor CNN: AlexNet conv features (paper default) or VGG-16's")
+    p.add_argument("--mode", default="deterministic", choices=["deterministic", "async"],
+                   help="deterministic: results are a pure function of inputs, flags and seed "
+                        "(weights finished at frame t are applied at frame t+LAG); async: the "
+                        "tracker never waits, observations are dropped when the learner lags")
+    p.add_argument("--lag", type=int, default=8,
+                   help="deterministic mode: frames the tracker may run ahead of the learner")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="stop each sequence after N frames (scored on those frames)")
+    p.add_argument("--seed", type=int, default=0, help="seed for torch and random negatives")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                   help="where the CNNs run (auto: CUDA when available)")
+    p.add_argument("--weights", metavar="PATH",
+                   help="pretrained weights to start from: .npz of torchvision 'features' "
+                        "tensors or a torchvision .pth; default: ImageNet, fetched and cached")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads per process (0: half the cores)")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m tracker_proc", description=__doc__)
+    add_tracker_args(p)
+    p.add_argument("--endpoint", help="learner endpoint; without it the tracker runs alone "
+                                      "with the pretrained descriptor")
+    p.add_argument("--stream", default="tracker-0", help="stream id announced to the learner")
+    p.add_argument("--learner-timeout", type=float, default=300.0,
+                   help="seconds to wait for the learner before giving up")
+    p.add_argument("--record", help="write every message this tracker sends and receives here")
+    return p.parse_args(argv)
+
+
+def summary_line(report) -> str:
+    m = report.metrics
+    parts = [f"{report.sequence}: {report.frames} frames at {report.fps:.2f} fps",
+             f"{report.tracks} tracks", f"{len(report.swaps)} weight swaps"]
+    if report.dropped:
+        parts.append(f"{report.dropped} observations dropped")
+    if report.learner:
+        parts.append(f"{report.learner['batches']} batches")
+    if report.empty_boxes:
+        parts.append(f"{report.empty_boxes} empty boxes skipped")
+    if m:
+        parts.append(f"MOTA {m['MOTA']:.1f} MOTP {m['MOTP']:.1f} IDF1 {m['IDF1']:.1f} "
+                     f"HOTA {m['HOTA']:.1f} IDSW {m['IDSW']} FP {m['FP']} FN {m['FN']}")
+    return ", ".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    device = configure_torch(args.device, args.threads, args.seed)
+    from shared import protocol as P
+    from shared.models import arch_spec
+    from shared.motio import MotFormatError, find_sequences, load_sequence
+    from shared.weights import WeightsError, load_pretrained
+    from tracker_proc.describer import HotSwapDescriber
+    from tracker_proc.link import LearnerError, LearnerLink
+    from tracker_proc.run import track_sequence
+
+    def log(msg: str) -> None:
+        print(f"[tracker] {msg}", file=sys.stderr, flush=True)
+
+    try:
+        seq_dirs = find_sequences(args.seq)
+        state = load_pretrained(args.model, args.weights, log=log)
+    except (MotFormatError, WeightsError) as exc:
+        log(f"error: {exc}")
+        return 2
+    describer = HotSwapDescriber(args.model, state, device)
+    spec = arch_spec(args.model)
+    link = recorder = None
+    if args.endpoint:
+        if args.record:
+            from shared.recording import Recorder
+            recorder = Recorder(args.record, side="tracker", stream=args.stream)
+        link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,
+                                                  patch_size=spec.patch_size, norm=spec.norm),
+                           mode=args.mode, lag=args.lag, timeout=args.learner_timeout,
+                           record=recorder.write if recorder else None)
+    out = Path(args.out)
+    reports = []
+    try:
+        if link:
+            link.connect()
+        for seq_dir in seq_dirs:
+            seq = load_sequence(seq_dir)
+            report = track_sequence(seq, describer, out, config=TrackerConfig(), link=link,
+                                    max_frames=args.max_frames)
+            reports.append(report)
+            print(summary_line(report), flush=True)
+    except MotFormatError as exc:
+        log(f"error: {exc}")
+        return 2
+    except LearnerError as exc:
+        log(f"error: {exc}")
+        return 3
+    finally:
+        if link:
+            link.close()
+        if recorder:
+            recorder.close()
+    if len(reports) > 1:
+        (out / "summary.json").write_text(json.dumps(
+            {r.sequence: r.metrics for r in reports}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""The tracker's descriptor, with weights that can be replaced between frames."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from shared.digest import state_digest
+from shared.models import build_model, describe, load_state
+
+
+class HotSwapDescriber:
+    """Two copies of the model: ``describe`` uses the active one, ``swap`` loads new weights into
+    the spare and then exchanges references, so a frame is never described with half-loaded
+    weights and no weights are copied while describing.
+
+    Attributes
+    ----------
+    version : int
+        Learner model version of the active weights (0: pretrained, as loaded).
+    digest : str
+        :func:`shared.digest.state_digest` of the active weights.
+    """
+
+    def __init__(self, arch: str, pretrained: Mapping[str, np.ndarray],
+                 device: torch.device | str = "cpu") -> None:
+        self.arch = arch
+        self.device = torch.device(device)
+        self._pretrained = dict(pretrained)
+        self._pretrained_digest = state_digest(self._pretrained)
+        self.active = build_model(arch, pretrained).to(self.device).eval()
+        self.spare = build_model(arch, pretrained).to(self.device).eval()
+        self.version = 0
+        self.digest = self._pretrained_digest
+
+    def describe(self, patches: np.ndarray) -> np.ndarray:
+        return describe(self.active, patches, self.device)
+
+    def swap(self, tensors: Mapping[str, np.ndarray], version: int, digest: str) -> bool:
+        """Make ``tensors`` the active weights; returns False when they already are."""
+        if digest == self.digest:
+            self.version = version
+            return False
+        load_state(self.spare, tensors)
+        self.active, self.spare = self.spare, self.active
+        self.version, self.digest = version, digest
+        return True
+
+    def reset(self) -> bool:
+        """Back to the pretrained weights (start of a sequence)."""
+        return self.swap(self._pretrained, 0, self._pretrained_digest)

@@ -1,0 +1,215 @@
+"""The tracker's end of the wire: one DEALER socket to the learner.
+
+Two policies decide when published weights are applied:
+
+``deterministic``
+    Before frame ``f`` the tracker waits for the learner's acknowledgement of frame ``f - lag``
+    and applies exactly the model version named there. The tracker may run ``lag`` frames ahead
+    of the learner, both work concurrently, and yet the weights used at every frame are a pure
+    function of the inputs.
+``async``
+    The tracker never waits. Sends that would block (the learner's queue is full, or it is
+    stopped) drop that frame's observation and count it; between frames the newest weights
+    received, if any, are applied.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import zmq
+
+from shared import protocol as P
+
+QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
+
+
+class LearnerError(RuntimeError):
+    """The learner refused a message, went silent, or answered out of protocol."""
+
+
+@dataclass
+class LinkStats:
+    sent: int = 0
+    dropped: int = 0
+    weights_received: int = 0
+    refused: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+class LearnerLink:
+    """Connection of one tracker stream to a learner.
+
+    Parameters
+    ----------
+    endpoint : the learner's ROUTER endpoint
+    hello : what this stream announces
+    mode : "deterministic" or "async"
+    lag : frames the tracker may run ahead in deterministic mode
+    timeout : seconds to wait for the learner before giving up (deterministic waits, handshake)
+    record : called with ``(direction, parts)`` for every message in or out
+    """
+
+    def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
+                 lag: int = 8, timeout: float = 300.0,
+                 record: Callable[[str, list], None] | None = None,
+                 context: zmq.Context | None = None) -> None:
+        if mode not in ("deterministic", "async"):
+            raise ValueError(f"mode must be deterministic or async, not {mode!r}")
+        self.hello = hello
+        self.mode = mode
+        self.lag = max(1, lag)
+        self.timeout = timeout
+        self.record = record
+        self.stats = LinkStats()
+        self.sock = (context or zmq.Context.instance()).socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0 if mode == "async" else 2000)
+        self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
+        self.sock.setsockopt(zmq.RCVHWM, 1000)
+        self.sock.connect(endpoint)
+        self.seq: str | None = None
+        self._acks: dict[int, int] = {}
+        self._weights: dict[int, P.Weights] = {}
+        self._done: P.SeqDone | None = None
+        self.welcome: P.Welcome | None = None
+
+    # ------------------------------------------------------------ plumbing
+
+    def _send(self, msg: P.Message, block: bool = True) -> bool:
+        parts = P.encode(msg)
+        try:
+            self.sock.send_multipart(parts, copy=False, flags=0 if block else zmq.NOBLOCK)
+        except zmq.Again:
+            return False
+        if self.record:
+            self.record("out", parts)
+        return True
+
+    def _receive(self, timeout_ms: int) -> bool:
+        """Take in one message if one arrives within ``timeout_ms``; returns whether one did."""
+        if not self.sock.poll(timeout_ms, zmq.POLLIN):
+            return False
+        parts = self.sock.recv_multipart(copy=False)
+        if self.record:
+            self.record("in", parts)
+        try:
+            msg = P.decode(parts)
+        except P.ProtocolError as exc:
+            raise LearnerError(f"the learner sent a malformed message: {exc}") from None
+        if isinstance(msg, P.Weights):
+            self.stats.weights_received += 1
+            if msg.model != self.hello.model:
+                raise LearnerError(f"weights for {msg.model!r}, this stream runs "
+                                   f"{self.hello.model!r}")
+            if self.mode == "async":
+                self._weights.clear()  # only the newest matters when nobody waits
+            self._weights[msg.version] = msg
+        elif isinstance(msg, P.Ack):
+            if msg.seq == self.seq:
+                self._acks[msg.frame] = msg.model_version
+        elif isinstance(msg, P.SeqDone):
+            self._done = msg
+        elif isinstance(msg, P.Welcome):
+            self.welcome = msg
+        elif isinstance(msg, P.Error):
+            self.stats.refused += 1
+            self.stats.errors.append(f"{msg.code}: {msg.message}")
+            if self.mode == "deterministic":
+                raise LearnerError(f"the learner refused {msg.about or 'a message'}: "
+                                   f"{msg.message}")
+        return True
+
+    def _wait(self, ready: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + self.timeout
+        while not ready():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LearnerError(f"no {what} from the learner within {self.timeout:.0f}s")
+            self._receive(int(min(left, 1.0) * 1000) + 1)
+
+    def _drain(self) -> None:
+        while self._receive(0):
+            pass
+
+    # ------------------------------------------------------------ protocol
+
+    def connect(self) -> P.Welcome:
+        """Handshake; raises :class:`LearnerError` when the learner refuses or never answers."""
+        self._send(self.hello)
+        try:
+            self._wait(lambda: self.welcome is not None, "welcome")
+        except LearnerError as exc:
+            if self.stats.errors:
+                raise LearnerError(f"the learner refused the handshake: {self.stats.errors[-1]}"
+                                   ) from None
+            raise exc
+        if self.mode == "async" and self.stats.errors:
+            raise LearnerError(f"the learner refused the handshake: {self.stats.errors[-1]}")
+        return self.welcome
+
+    def start_sequence(self, seq: str, reset: bool = True) -> None:
+        self.seq, self._acks, self._done = seq, {}, None
+        self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
+                   block=self.mode == "deterministic")
+        if self.mode == "deterministic":
+            self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start")
+
+    def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray) -> bool:
+        """Stream one frame's patches; in async mode returns False when it had to be dropped."""
+        ok = self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame,
+                                boxes=boxes, patches=patches), block=self.mode == "deterministic")
+        if ok:
+            self.stats.sent += 1
+        else:
+            self.stats.dropped += 1
+        return ok
+
+    def weights_due(self, frame: int, first_frame: int = 1) -> P.Weights | None:
+        """The weights to use from frame ``frame`` on, or None to keep the current ones.
+
+        Deterministic: blocks until frame ``frame - lag`` (or the sequence start) is
+        acknowledged and returns the version named there. Async: the newest weights received.
+        """
+        if self.mode == "async":
+            self._drain()
+            if not self._weights:
+                return None
+            newest = self._weights.pop(max(self._weights))
+            self._weights.clear()
+            return newest
+        target = frame - self.lag
+        if target < first_frame:
+            target = 0  # the seq_start acknowledgement
+        self._wait(lambda: target in self._acks, f"acknowledgement of frame {target}")
+        self._drain()
+        version = self._acks[target]
+        for f in [f for f in self._acks if f < target]:
+            del self._acks[f]
+        for v in [v for v in self._weights if v < version]:
+            del self._weights[v]
+        return self._weights.pop(version, None)
+
+    def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
+        """Close the sequence; returns the learner's summary, or None if it did not come in
+        time (async mode waits at most ``wait`` seconds, default 2)."""
+        sent = self._send(P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames),
+                          block=self.mode == "deterministic")
+        if not sent:
+            return None
+        if self.mode == "deterministic":
+            self._wait(lambda: self._done is not None, "seq_done")
+        else:
+            deadline = time.monotonic() + (2.0 if wait is None else wait)
+            while self._done is None and time.monotonic() < deadline:
+                self._receive(100)
+        done, self.seq = self._done, None
+        return done
+
+    def close(self) -> None:
+        try:
+            self._send(P.Bye(stream=self.hello.stream), block=False)
+        finally:
+            self.sock.close()

@@ -1,0 +1,109 @@
+"""The tracker's per-sequence loop: read, crop, stream, (maybe swap), describe, associate."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from shared import protocol as P
+from shared.config import TrackerConfig
+from shared.metrics import evaluate
+from shared.models import arch_spec
+from shared.motio import Sequence, read_mot_file, write_results
+from shared.patches import crop_patches
+from tracker_proc.describer import HotSwapDescriber
+from tracker_proc.link import LearnerLink
+from tracker_proc.tracker import Tracker
+
+
+@dataclass
+class SequenceReport:
+    """What one sequence run produced; written next to the results as ``<name>.run.json``."""
+
+    sequence: str
+    frames: int = 0
+    detections: int = 0
+    empty_boxes: int = 0  # boxes with nothing left inside the image after clipping
+    seconds: float = 0.0
+    fps: float = 0.0
+    tracks: int = 0
+    swaps: list[dict] = field(default_factory=list)  # weights applied: frame, version, digest
+    sent: int = 0
+    dropped: int = 0
+    learner: dict | None = None  # the learner's seq_done summary
+    metrics: dict | None = None
+    results: str = ""
+
+
+def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
+                   config: TrackerConfig | None = None, link: LearnerLink | None = None,
+                   max_frames: int | None = None, progress: bool | None = None,
+                   ) -> SequenceReport:
+    """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
+    when the sequence has ground truth, and ``.run.json``).
+
+    If a frame cannot be read, the rows tracked so far go to ``<name>.partial.txt`` before the
+    error propagates, so no finished work is lost.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    patch_size = arch_spec(describer.arch).patch_size
+    tracker = Tracker(config)
+    report = SequenceReport(sequence=seq.name)
+    if describer.reset():
+        report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
+    if link:
+        link.start_sequence(seq.name, reset=True)
+    n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
+    start = time.perf_counter()
+    try:
+        # disable=None: a bar on a terminal, silence in logs and pipes.
+        bar = tqdm(range(1, n_frames + 1), desc=seq.name, unit="frame", leave=False,
+                   disable=None if progress is None else not progress)
+        for frame in bar:
+            image = seq.read_frame(frame)
+            dets = seq.frame_detections(frame)
+            patches, kept = crop_patches(image, dets, patch_size)
+            boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
+            report.detections += len(dets)
+            report.empty_boxes += len(dets) - len(kept)
+            if link:
+                link.send_frame(frame, boxes, patches)
+                weights = link.weights_due(frame)
+                if weights is not None and _apply(describer, weights):
+                    tracker.redescribe(describer.describe)
+                    report.swaps.append({"frame": frame, "version": weights.version,
+                                         "digest": weights.digest})
+            descriptors = describer.describe(patches)
+            tracker.update(frame, boxes, descriptors, patches)
+            report.frames = frame
+    except BaseException:
+        write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
+        raise
+    report.seconds = time.perf_counter() - start
+    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
+    if link:
+        done = link.end_sequence(report.frames)
+        report.learner = asdict(done) if done else None
+        report.sent, report.dropped = link.stats.sent, link.stats.dropped
+    rows = tracker.results()
+    report.tracks = len({r[1] for r in rows})
+    result_path = out_dir / f"{seq.name}.txt"
+    write_results(result_path, rows)
+    report.results = str(result_path)
+    if seq.gt_path is not None:
+        gt = read_mot_file(seq.gt_path)
+        # A run cut short by --max-frames is scored on the frames it saw.
+        report.metrics = evaluate(gt[gt[:, 0] <= report.frames], read_mot_file(result_path))
+        (out_dir / f"{seq.name}.metrics.json").write_text(json.dumps(report.metrics, indent=2)
+                                                          + "\n")
+    (out_dir / f"{seq.name}.run.json").write_text(json.dumps(asdict(report), indent=2) + "\n")
+    return report
+
+
+def _apply(describer: HotSwapDescriber, weights: P.Weights) -> bool:
+    return describer.swap(weights.tensors, weights.version, weights.digest)
