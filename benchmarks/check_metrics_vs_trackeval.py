@@ -444,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     n_ok = {"named": 0, "fuzz": 0}
     n_all = {"named": 0, "fuzz": 0}
     worst = 0.0
-    summary = [f"{'case':<20} " + " ".join(f"{k + ' ours/TE':>22}" for k in KEY_METRICS)
+    summary = [f"{'case':<24} " + " ".join(f"{k + ' ours/TE':>22}" for k in KEY_METRICS)
                + f" {'IDSW':>11} {'FP':>11} {'FN':>11}  agree"]
     for name, case_gt, case_res, job in cases:
         ours = evaluate_files(case_gt, case_res)
@@ -458,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
         if not ok or not (args.quiet or is_fuzz):
             print("\n".join(lines) + "\n")
         if not ok or not is_fuzz:
-            summary.append(f"{name:<20} "
+            summary.append(f"{name:<24} "
                            + " ".join(f"{ours[k]:>10.3f}/{t[k]:<11.3f}" for k in KEY_METRICS)
                            + " ".join(f" {ours[k]:>5d}/{t[k]:<5d}" for k in ("IDSW", "FP", "FN"))
                            + f"  {'yes' if ok else 'NO'}")

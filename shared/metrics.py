@@ -90,12 +90,12 @@ def box_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     return inter / union
 
 
-def _as_rows(arr: np.ndarray, name: str) -> np.ndarray:
+def _as_rows(arr: np.ndarray, name: str, min_cols: int) -> np.ndarray:
     arr = np.asarray(arr, dtype=np.float64)
     if arr.size == 0:
         return np.zeros((0, 10), dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] < 7:
-        raise ValueError(f"{name}: expected an (N, >=7) array of MOTChallenge rows, "
+    if arr.ndim != 2 or arr.shape[1] < min_cols:
+        raise ValueError(f"{name}: expected an (N, >={min_cols}) array of MOTChallenge rows, "
                          f"got shape {arr.shape}")
     return arr
 
@@ -110,8 +110,8 @@ def _check_unique(frames: np.ndarray, ids: np.ndarray, what: str) -> None:
 
 
 def _preprocess(gt: np.ndarray, res: np.ndarray) -> _Frames:
-    gt = _as_rows(gt, "gt")
-    res = _as_rows(res, "res")
+    gt = _as_rows(gt, "gt", 7)  # needs the flag column
+    res = _as_rows(res, "res", 6)
     gt_frames = np.trunc(gt[:, 0]).astype(np.int64)
     gt_ids = np.trunc(gt[:, 1]).astype(np.int64)
     tr_frames = np.trunc(res[:, 0]).astype(np.int64)
@@ -333,7 +333,7 @@ def evaluate(gt: np.ndarray, res: np.ndarray) -> dict[str, float]:
     ------
     ValueError
         If an id occurs twice in a frame, if a tracker row has a class (column 8) above 1,
-        or if an array is not ``(N, >=7)``.
+        or if ``gt`` is not ``(N, >=7)`` or ``res`` not ``(N, >=6)``.
     """
     d = _preprocess(gt, res)
     clear = _clear(d)

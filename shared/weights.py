@@ -262,8 +262,19 @@ def _numpy_dtype(*args: Any) -> np.dtype:
     return dt
 
 
+def _latin1_encode(obj: Any, encoding: Any = "utf-8") -> bytes:
+    """``_codecs.encode`` as protocol-2 pickles use it: a str back to the bytes it came from."""
+    if not isinstance(obj, str) or encoding not in ("latin1", "latin-1"):
+        raise pickle.UnpicklingError("_codecs.encode is admitted for latin1 text only")
+    return obj.encode("latin1")
+
+
 class NumpyUnpickler(_RestrictedUnpickler):
-    """Numpy arrays (``_reconstruct``, ``ndarray``, ``dtype``) inside plain containers only."""
+    """Numpy arrays (``_reconstruct``, ``ndarray``, ``dtype``) inside plain containers only.
+
+    Protocol-2 pickles written by Python 3 carry raw bytes as ``_codecs.encode(text, "latin1")``,
+    so that one call is admitted too, for latin1 text only.
+    """
 
     allowed = MappingProxyType(
         {
@@ -271,6 +282,7 @@ class NumpyUnpickler(_RestrictedUnpickler):
             ("numpy._core.multiarray", "_reconstruct"): _numpy_reconstruct,
             ("numpy", "ndarray"): np.ndarray,
             ("numpy", "dtype"): _numpy_dtype,
+            ("_codecs", "encode"): _latin1_encode,
         }
     )
 

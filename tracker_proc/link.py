@@ -50,12 +50,13 @@ class LearnerLink:
     mode : "deterministic" or "async"
     lag : frames the tracker may run ahead in deterministic mode
     timeout : seconds to wait for the learner before giving up (deterministic waits, handshake)
-    record : called with ``(direction, parts)`` for every message in or out
+    record : called with ``(direction, parts, seq, frame, model_version)`` for every message
+        in or out, ``frame`` being the last frame sent and ``model_version`` the one in use
     """
 
     def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
                  lag: int = 8, timeout: float = 300.0,
-                 record: Callable[[str, list], None] | None = None,
+                 record: Callable[[str, list, str, int, int], None] | None = None,
                  context: zmq.Context | None = None) -> None:
         if mode not in ("deterministic", "async"):
             raise ValueError(f"mode must be deterministic or async, not {mode!r}")
@@ -71,6 +72,8 @@ class LearnerLink:
         self.sock.setsockopt(zmq.RCVHWM, 1000)
         self.sock.connect(endpoint)
         self.seq: str | None = None
+        self.frame = 0  # last frame sent
+        self.model_version = 0  # version the tracker is using; set by whoever applies weights
         self._acks: dict[int, int] = {}
         self._weights: dict[int, P.Weights] = {}
         self._done: P.SeqDone | None = None
@@ -85,7 +88,7 @@ class LearnerLink:
         except zmq.Again:
             return False
         if self.record:
-            self.record("out", parts)
+            self.record("out", parts, self.seq or "", self.frame, self.model_version)
         return True
 
     def _receive(self, timeout_ms: int) -> bool:
@@ -94,7 +97,7 @@ class LearnerLink:
             return False
         parts = self.sock.recv_multipart(copy=False)
         if self.record:
-            self.record("in", parts)
+            self.record("in", parts, self.seq or "", self.frame, self.model_version)
         try:
             msg = P.decode(parts)
         except P.ProtocolError as exc:
@@ -151,7 +154,7 @@ class LearnerLink:
         return self.welcome
 
     def start_sequence(self, seq: str, reset: bool = True) -> None:
-        self.seq, self._acks, self._done = seq, {}, None
+        self.seq, self._acks, self._done, self.frame = seq, {}, None, 0
         self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
                    block=self.mode == "deterministic")
         if self.mode == "deterministic":
@@ -159,6 +162,7 @@ class LearnerLink:
 
     def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray) -> bool:
         """Stream one frame's patches; in async mode returns False when it had to be dropped."""
+        self.frame = frame
         ok = self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame,
                                 boxes=boxes, patches=patches), block=self.mode == "deterministic")
         if ok:

@@ -57,6 +57,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     if describer.reset():
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
     if link:
+        link.model_version = 0
         link.start_sequence(seq.name, reset=True)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     start = time.perf_counter()
@@ -74,10 +75,12 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             if link:
                 link.send_frame(frame, boxes, patches)
                 weights = link.weights_due(frame)
-                if weights is not None and _apply(describer, weights):
-                    tracker.redescribe(describer.describe)
-                    report.swaps.append({"frame": frame, "version": weights.version,
-                                         "digest": weights.digest})
+                if weights is not None:
+                    if _apply(describer, weights):
+                        tracker.redescribe(describer.describe)
+                        report.swaps.append({"frame": frame, "version": weights.version,
+                                             "digest": weights.digest})
+                    link.model_version = describer.version
             descriptors = describer.describe(patches)
             tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame

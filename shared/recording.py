@@ -1,0 +1,105 @@
+"""Recordings of the wire: every message between one tracker and the learner, in order.
+
+File layout (format version 1), a stream of msgpack objects:
+
+1. a header map ``{"format": "delta-recording", "version": 1, "stream": str, "created_by": str}``
+2. one map per message: ``{"i": n, "dir": "t2l" | "l2t", "seq": str, "frame": int,
+   "model_version": int, "parts": [bin, ...]}`` where ``frame`` is the last frame the tracker had
+   sent and ``model_version`` the version it was using when the message crossed; ``parts`` are
+   the message's ZeroMQ parts exactly as they travelled.
+
+``docs/PROTOCOL.md`` documents the format for other implementations.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+
+FORMAT = "delta-recording"
+FORMAT_VERSION = 1
+
+
+class RecordingError(ValueError):
+    """A recording is not in the documented format."""
+
+
+@dataclass(frozen=True)
+class Record:
+    index: int
+    direction: str  # "t2l": tracker to learner, "l2t": learner to tracker
+    seq: str
+    frame: int
+    model_version: int
+    parts: list[bytes]
+
+    def fingerprint(self) -> str:
+        """SHA-256 over the parts: equal exactly when the message is byte-identical."""
+        h = hashlib.sha256()
+        for p in self.parts:
+            h.update(len(p).to_bytes(8, "little"))
+            h.update(p)
+        return h.hexdigest()
+
+
+class Recorder:
+    """Appends messages to a recording as they cross the tracker's socket."""
+
+    def __init__(self, path: str | os.PathLike, stream: str, side: str = "tracker") -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "wb")
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self._fh.write(self._packer.pack({"format": FORMAT, "version": FORMAT_VERSION,
+                                          "stream": stream, "created_by": side}))
+        self._n = 0
+
+    def write(self, direction: str, parts: list, seq: str, frame: int,
+              model_version: int) -> None:
+        """Record one message; ``direction`` is "out" (tracker sent) or "in" (it received)."""
+        raw = [bytes(memoryview(getattr(p, "buffer", p)).cast("B")) for p in parts]
+        self._fh.write(self._packer.pack({
+            "i": self._n, "dir": "t2l" if direction == "out" else "l2t", "seq": seq,
+            "frame": frame, "model_version": model_version, "parts": raw}))
+        self._n += 1
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def read_recording(path: str | os.PathLike) -> tuple[dict, Iterator[Record]]:
+    """The header and an iterator over the records; raises :class:`RecordingError`."""
+    fh = open(path, "rb")
+    unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=1 << 30)
+    try:
+        header = next(unpacker)
+    except (StopIteration, ValueError, msgpack.UnpackException) as exc:
+        fh.close()
+        raise RecordingError(f"{path}: not a recording ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        fh.close()
+        raise RecordingError(f"{path}: not a {FORMAT} file")
+    if header.get("version") != FORMAT_VERSION:
+        fh.close()
+        raise RecordingError(f"{path}: recording format {header.get('version')!r}, "
+                             f"this version reads {FORMAT_VERSION}")
+
+    def records() -> Iterator[Record]:
+        with fh:
+            try:
+                for n, obj in enumerate(unpacker):
+                    try:
+                        yield Record(obj["i"], obj["dir"], obj["seq"], obj["frame"],
+                                     obj["model_version"], list(obj["parts"]))
+                    except (KeyError, TypeError):
+                        raise RecordingError(f"{path}: record {n} is malformed") from None
+            except (ValueError, msgpack.UnpackException) as exc:
+                raise RecordingError(f"{path}: truncated or corrupt after record "
+                                     f"{n if 'n' in dir() else 0}: {exc}") from None
+
+    return header, records()
