@@ -136,6 +136,7 @@ def save_npz(path: str | os.PathLike, state: Mapping[str, np.ndarray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)  # mkstemp makes it 0600; a cache is not secret
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **{k: np.asarray(v) for k, v in state.items()})
             f.flush()
@@ -588,6 +589,8 @@ def parse_lpips_ckpt(
     if not isinstance(obj, dict) or not isinstance(obj.get(root), dict):
         raise WeightsError(f"{where}: no {root!r} entry")
     convs = obj[root]
+    if not all(isinstance(k, str) for k in convs):
+        raise WeightsError(f"{where}: {root} has non-string keys")
     names = [f"Conv_{i}" for i in range(len(layers))]
     if sorted(convs) != sorted(names):
         raise WeightsError(f"{where}: {root} holds {sorted(convs)}, expected {names}")
