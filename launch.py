@@ -12,6 +12,7 @@ started and the pretrained descriptor is used throughout.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -27,7 +28,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="launch.py", description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    add_tracker_args(p)
+    add_tracker_args(p, seq_required=False)
     p.add_argument("--no-learning", action="store_true",
                    help="ablation: no learner, the pretrained descriptor throughout")
     p.add_argument("--easy-positives", action="store_true",
@@ -36,7 +37,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="ablation: negative is a random other detection of the frame")
     p.add_argument("--record", metavar="FILE",
                    help="record every message crossing the wire, both directions, to FILE")
-    return p.parse_args(argv)
+    p.add_argument("--replay", metavar="FILE",
+                   help="instead of running, replay a recording against a fresh learner and a "
+                        "fresh tracker; exit 0 only on an exact match (see shared/replay.py)")
+    args = p.parse_args(argv)
+    if not args.seq and not args.replay:
+        p.error("--seq is required (or --replay FILE)")
+    return args
 
 
 def _common(args: argparse.Namespace) -> list[str]:
@@ -49,6 +56,9 @@ def _common(args: argparse.Namespace) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.replay:
+        from shared.replay import main as replay
+        return replay([args.replay, *(["--seq", *args.seq] if args.seq else [])])
     from shared.motio import MotFormatError, find_sequences
     from shared.weights import WeightsError, load_pretrained
 
@@ -63,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    tracker_cmd = [sys.executable, "-m", "tracker_proc", "--seq", *args.seq, "--out", args.out,
+    seqs = [str(Path(d).resolve()) for d in args.seq]
+    tracker_cmd = [sys.executable, "-m", "tracker_proc", "--seq", *seqs, "--out", args.out,
                    "--mode", args.mode, "--lag", str(args.lag), *_common(args)]
     if args.max_frames is not None:
         tracker_cmd += ["--max-frames", str(args.max_frames)]
@@ -79,8 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.random_negatives:
             learner_cmd.append("--random-negatives")
         if args.record:
-            # The tracker's socket sees every message in both directions: it records.
-            tracker_cmd += ["--record", args.record]
+            # The tracker's socket sees every message in both directions: it records, with
+            # both command lines so that a replay can re-create the run.
+            meta = {"learner": learner_cmd[3:], "tracker": tracker_cmd[3:]}
+            tracker_cmd += ["--record", args.record, "--record-meta", json.dumps(meta)]
         learner = subprocess.Popen(learner_cmd, env=env)
         try:
             rc = subprocess.call([*tracker_cmd, "--endpoint", endpoint], env=env)

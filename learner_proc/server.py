@@ -15,6 +15,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
 import zmq
 
 from learner_proc.learner import OnlineLearner
@@ -94,12 +95,15 @@ class LearnerServer:
         self.log(f"serving {self.learner.arch} on {self.endpoint}")
         poller = zmq.Poller()
         poller.register(self.sock, zmq.POLLIN)
+        next_expiry = time.monotonic() + 1.0
         while not self._stop:
-            if not poller.poll(200):
+            if poller.poll(200):
+                parts = self.sock.recv_multipart(copy=False)
+                self.handle(parts[0].bytes, parts[1:])
+            # On a timer, not only when idle: a busy learner must still drop silent streams.
+            if time.monotonic() >= next_expiry:
                 self._expire_silent()
-                continue
-            parts = self.sock.recv_multipart(copy=False)
-            self.handle(parts[0].bytes, parts[1:])
+                next_expiry = time.monotonic() + 1.0
             if self.once and self._served_any and not self.sessions:
                 break
         self.sock.close(0)
@@ -195,10 +199,11 @@ class LearnerServer:
             self._seq_end(identity, session, msg)
         elif isinstance(msg, P.Describe):
             self._check_patches(msg.patches, msg.TYPE)
-            d = describe(self.learner.model.eval(), msg.patches, self.learner.device)
+            d = (describe(self.learner.model.eval(), msg.patches, self.learner.device)
+                 if len(msg.patches) else np.zeros((0, self.spec.dim), dtype=np.float32))
             self.send(identity, P.Descriptors(stream=session.hello.stream, request=msg.request,
                                               model_version=self.learner.version,
-                                              descriptors=d.reshape(len(msg.patches), -1)))
+                                              descriptors=d))
         elif isinstance(msg, P.GetWeights):
             self.send(identity, self.weights_parts())
         elif isinstance(msg, P.Bye):
@@ -222,20 +227,24 @@ class LearnerServer:
             raise P.ProtocolError(f"hello: already serving {MAX_STREAMS} streams")
         self.sessions[identity] = Session(identity, msg)
         self._served_any = True
-        self.log(f"stream {msg.stream!r} connected")
         self.send(identity, P.Welcome(
             stream=msg.stream, model=self.learner.arch, patch_size=self.spec.patch_size,
             norm=self.spec.norm, model_version=self.learner.version,
             digest=self.weights_digest(),
             batch_size=self.learner.config.batch_size,
             buffer_length=self.learner.config.buffer_length))
+        self.log(f"stream {msg.stream!r} connected")
 
     def _seq_start(self, identity: bytes, s: Session, msg: P.SeqStart) -> None:
         if s.seq is not None:
             raise P.ProtocolError(f"seq_start: sequence {s.seq!r} has not ended")
         s.seq, s.last_frame = msg.seq, 0
         self.learner.start_sequence(s.hello.stream)
-        if msg.reset:
+        busy = [o.hello.stream for o in self.sessions.values() if o is not s and o.seq]
+        if msg.reset and busy:
+            # The model is shared: resetting it would wipe what the other streams are using.
+            self.log(f"{s.hello.stream}/{msg.seq}: reset ignored, streams {busy} are mid-sequence")
+        elif msg.reset:
             self.learner.reset()
             self.publish(s.hello.stream, msg.seq, 0)
         s.loss_mark = len(self.learner.losses)

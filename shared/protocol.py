@@ -13,6 +13,7 @@ touching any state.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Union
@@ -260,8 +261,7 @@ def encode(msg: Message) -> list[Part]:
         head = _header(msg, model=msg.model, version=int(msg.version), digest=msg.digest,
                        tensors=specs, stream=msg.stream, seq=msg.seq, frame=int(msg.frame))
         return [head, *arrays]
-    fields = {k: getattr(msg, k) for k in msg.__dataclass_fields__}
-    return [_header(msg, **fields)]
+    return [_header(msg, **{f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)})]
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,11 +2,15 @@
 
 File layout (format version 1), a stream of msgpack objects:
 
-1. a header map ``{"format": "delta-recording", "version": 1, "stream": str, "created_by": str}``
+1. a header map ``{"format": "delta-recording", "version": 1, "stream": str, "created_by": str,
+   "meta": map}``; ``meta`` holds what a replay needs to re-create the run (the command lines of
+   both processes, as ``launch.py`` passes them)
 2. one map per message: ``{"i": n, "dir": "t2l" | "l2t", "seq": str, "frame": int,
    "model_version": int, "parts": [bin, ...]}`` where ``frame`` is the last frame the tracker had
    sent and ``model_version`` the version it was using when the message crossed; ``parts`` are
-   the message's ZeroMQ parts exactly as they travelled.
+   the message's ZeroMQ parts exactly as they travelled
+3. after each sequence, a map ``{"i": n, "dir": "result", "seq": str, "frame": frames,
+   "model_version": int, "parts": [sha256 hex of the results file as bytes]}``
 
 ``docs/PROTOCOL.md`` documents the format for other implementations.
 """
@@ -50,13 +54,15 @@ class Record:
 class Recorder:
     """Appends messages to a recording as they cross the tracker's socket."""
 
-    def __init__(self, path: str | os.PathLike, stream: str, side: str = "tracker") -> None:
+    def __init__(self, path: str | os.PathLike, stream: str, side: str = "tracker",
+                 meta: dict | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")
         self._packer = msgpack.Packer(use_bin_type=True)
         self._fh.write(self._packer.pack({"format": FORMAT, "version": FORMAT_VERSION,
-                                          "stream": stream, "created_by": side}))
+                                          "stream": stream, "created_by": side,
+                                          "meta": meta or {}}))
         self._n = 0
 
     def write(self, direction: str, parts: list, seq: str, frame: int,
@@ -67,6 +73,15 @@ class Recorder:
             "i": self._n, "dir": "t2l" if direction == "out" else "l2t", "seq": seq,
             "frame": frame, "model_version": model_version, "parts": raw}))
         self._n += 1
+
+    def result(self, seq: str, frames: int, model_version: int, results: Path) -> None:
+        """Record the digest of a finished sequence's results file."""
+        digest = hashlib.sha256(Path(results).read_bytes()).hexdigest().encode()
+        self._fh.write(self._packer.pack({
+            "i": self._n, "dir": "result", "seq": seq, "frame": frames,
+            "model_version": model_version, "parts": [digest]}))
+        self._n += 1
+        self._fh.flush()
 
     def close(self) -> None:
         self._fh.close()
@@ -91,15 +106,18 @@ def read_recording(path: str | os.PathLike) -> tuple[dict, Iterator[Record]]:
 
     def records() -> Iterator[Record]:
         with fh:
+            n = 0
             try:
                 for n, obj in enumerate(unpacker):
                     try:
-                        yield Record(obj["i"], obj["dir"], obj["seq"], obj["frame"],
-                                     obj["model_version"], list(obj["parts"]))
-                    except (KeyError, TypeError):
+                        rec = Record(int(obj["i"]), str(obj["dir"]), str(obj["seq"]),
+                                     int(obj["frame"]), int(obj["model_version"]),
+                                     [bytes(p) for p in obj["parts"]])
+                    except (KeyError, TypeError, ValueError):
                         raise RecordingError(f"{path}: record {n} is malformed") from None
+                    yield rec
             except (ValueError, msgpack.UnpackException) as exc:
-                raise RecordingError(f"{path}: truncated or corrupt after record "
-                                     f"{n if 'n' in dir() else 0}: {exc}") from None
+                raise RecordingError(f"{path}: truncated or corrupt after record {n}: "
+                                     f"{exc}") from None
 
     return header, records()

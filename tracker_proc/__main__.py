@@ -11,9 +11,9 @@ from shared.config import TrackerConfig
 from shared.runtime import configure_torch
 
 
-def add_tracker_args(p: argparse.ArgumentParser) -> None:
+def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> None:
     """Flags shared by ``python -m tracker_proc`` and ``launch.py``."""
-    p.add_argument("--seq", nargs="+", action="extend", required=True, metavar="DIR",
+    p.add_argument("--seq", nargs="+", action="extend", required=seq_required, metavar="DIR",
                    help="MOTChallenge sequence folder(s), or folder(s) of sequences; run one "
                         "after the other, the model reset to pretrained before each")
     p.add_argument("--out", default="out", metavar="DIR",
@@ -47,6 +47,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--learner-timeout", type=float, default=300.0,
                    help="seconds to wait for the learner before giving up")
     p.add_argument("--record", help="write every message this tracker sends and receives here")
+    p.add_argument("--record-meta", default="{}", help=argparse.SUPPRESS)  # JSON, from launch.py
     return p.parse_args(argv)
 
 
@@ -92,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.endpoint:
         if args.record:
             from shared.recording import Recorder
-            recorder = Recorder(args.record, side="tracker", stream=args.stream)
+            recorder = Recorder(args.record, side="tracker", stream=args.stream,
+                                meta=json.loads(args.record_meta))
         link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,
                                                   patch_size=spec.patch_size, norm=spec.norm),
                            mode=args.mode, lag=args.lag, timeout=args.learner_timeout,
@@ -107,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
             report = track_sequence(seq, describer, out, config=TrackerConfig(), link=link,
                                     max_frames=args.max_frames)
             reports.append(report)
+            if recorder:
+                recorder.result(seq.name, report.frames, describer.version, Path(report.results))
             print(summary_line(report), flush=True)
     except MotFormatError as exc:
         log(f"error: {exc}")

@@ -37,6 +37,7 @@ class LinkStats:
     dropped: int = 0
     weights_received: int = 0
     refused: int = 0
+    fetched: int = 0  # weights asked for with get_weights because they were not pushed to us
     errors: list[str] = field(default_factory=list)
 
 
@@ -67,7 +68,9 @@ class LearnerLink:
         self.record = record
         self.stats = LinkStats()
         self.sock = (context or zmq.Context.instance()).socket(zmq.DEALER)
-        self.sock.setsockopt(zmq.LINGER, 0 if mode == "async" else 2000)
+        # Async: a short linger so the final bye usually leaves, without hanging on a stopped
+        # learner.
+        self.sock.setsockopt(zmq.LINGER, 500 if mode == "async" else 2000)
         self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
         self.sock.setsockopt(zmq.RCVHWM, 1000)
         self.sock.connect(endpoint)
@@ -194,6 +197,16 @@ class LearnerLink:
             del self._acks[f]
         for v in [v for v in self._weights if v < version]:
             del self._weights[v]
+        if version != self.model_version and version not in self._weights:
+            # Weights precede the ack naming them on this pipe, so these were never pushed to
+            # us: we joined after they were published (another stream trained them), or they
+            # were dropped on a full queue. Catch up with the learner's current weights.
+            self.stats.fetched += 1
+            self._send(P.GetWeights(stream=self.hello.stream))
+            self._wait(lambda: any(v >= version for v in self._weights),
+                       f"weights of version {version} or later")
+            newest = max(self._weights)
+            return self._weights.pop(newest)
         return self._weights.pop(version, None)
 
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:

@@ -1,0 +1,253 @@
+"""Deterministic replay of a recording (see :mod:`shared.recording`).
+
+``learner`` side: a fresh learner process is driven with the recorded tracker-to-learner
+messages, one at a time, and every message it answers with must be byte-identical to the
+recorded one (so every weight digest, acknowledged version and loss matches).
+
+``tracker`` side: a fresh tracker process runs the recorded command against a stand-in learner
+that answers with the recorded messages; every message the tracker sends must be byte-identical
+to the recorded one, and its results files must have the recorded digests. This needs a
+recording of a deterministic-mode run (in async mode the tracker's behaviour depends on timing).
+
+Exit status 0 only on an exact match; otherwise a report of the first divergence::
+
+    python -m shared.replay RUN.rec [--side learner|tracker|both] [--seq DIR ...]
+
+The replay starts the processes as subprocesses and imports neither of their packages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import zmq
+
+from shared.recording import Record, RecordingError, read_recording
+
+ROOT = Path(__file__).resolve().parent.parent
+# Replies that close the answer to one request; weights pushed before an ack do not.
+_CLOSES = {"hello": {"welcome"}, "seq_start": {"ack"}, "frame": {"ack"}, "seq_end": {"seq_done"},
+           "get_weights": {"weights"}, "describe": {"descriptors"}, "bye": set()}
+
+
+class Divergence(Exception):
+    """The replay did not reproduce the recording; the message says where."""
+
+
+def message_type(parts: list[bytes]) -> str:
+    try:
+        head = msgpack.unpackb(parts[0], raw=False)
+        return str(head.get("type", "?"))
+    except Exception:
+        return "?"
+
+
+def _header(parts: list[bytes]) -> dict:
+    try:
+        head = msgpack.unpackb(parts[0], raw=False)
+    except Exception:
+        return {"undecodable header": parts[0][:32].hex() if parts else ""}
+    if isinstance(head, dict) and head.get("type") == "weights":
+        head.pop("tensors", None)
+    return head if isinstance(head, dict) else {"header": repr(head)[:80]}
+
+
+def _fingerprint(parts: list) -> str:
+    return Record(0, "", "", 0, 0, [bytes(memoryview(getattr(p, "buffer", p)).cast("B"))
+                                    for p in parts]).fingerprint()
+
+
+def group_replies(requests: list[Record], replies: list[Record]) -> list[list[Record]]:
+    """Split the learner's messages into the answer to each request, in order.
+
+    The learner answers requests one at a time and ZeroMQ keeps one pipe's order, so the replies
+    to request ``k`` are the run of messages up to the one that closes it (an ``error`` closes
+    any request).
+    """
+    groups: list[list[Record]] = []
+    i = 0
+    for req in requests:
+        closes = _CLOSES.get(message_type(req.parts), set()) | {"error"}
+        group: list[Record] = []
+        if message_type(req.parts) != "bye":
+            while i < len(replies):
+                group.append(replies[i])
+                i += 1
+                if message_type(group[-1].parts) in closes:
+                    break
+        groups.append(group)
+    if i != len(replies):
+        raise RecordingError(f"{len(replies) - i} learner messages answer no recorded request")
+    return groups
+
+
+def _where(rec: Record) -> str:
+    return (f"record {rec.index} ({rec.direction}, sequence {rec.seq!r}, frame {rec.frame}, "
+            f"model version {rec.model_version}, {message_type(rec.parts)})")
+
+
+def _differs(what: str, rec: Record, got: list | None) -> Divergence:
+    if got is None:
+        return Divergence(f"first divergence at {_where(rec)}: {what} sent nothing "
+                          f"(recorded {_header(rec.parts)})")
+    got_b = [bytes(memoryview(getattr(p, "buffer", p)).cast("B")) for p in got]
+    want, have = _header(rec.parts), _header(got_b)
+    diff = {k: (want.get(k), have.get(k)) for k in sorted(set(want) | set(have))
+            if want.get(k) != have.get(k)}
+    detail = (", ".join(f"{k}: recorded {a!r}, replayed {b!r}" for k, (a, b) in diff.items())
+              or "headers equal, buffers differ")
+    return Divergence(f"first divergence at {_where(rec)}: {detail}")
+
+
+def _replace(argv: list[str], flag: str, values: list[str] | None) -> list[str]:
+    """``argv`` with ``flag`` and its values removed, then re-added with ``values``."""
+    out, skip = [], False
+    for a in argv:
+        if a == flag:
+            skip = True
+            continue
+        if skip and not a.startswith("--"):
+            continue
+        skip = False
+        out.append(a)
+    return out + ([flag, *values] if values is not None else [])
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+
+
+def _load(path: str) -> tuple[dict, list[Record], list[Record], list[Record]]:
+    header, records = read_recording(path)
+    recs = list(records)
+    return (header, [r for r in recs if r.direction == "t2l"],
+            [r for r in recs if r.direction == "l2t"], [r for r in recs if r.direction == "result"])
+
+
+def replay_learner(path: str, timeout: float = 600.0, log=print) -> int:
+    """Re-drive a fresh learner; returns the number of learner messages checked."""
+    header, requests, replies, _ = _load(path)
+    groups = group_replies(requests, replies)
+    argv = header.get("meta", {}).get("learner")
+    if not argv:
+        raise RecordingError(f"{path}: the recording does not say how its learner was started")
+    ctx = zmq.Context()
+    with tempfile.TemporaryDirectory(prefix="delta-replay-") as tmp:
+        endpoint = f"ipc://{tmp}/learner.sock"
+        proc = subprocess.Popen([sys.executable, "-m", "learner_proc",
+                                 *_replace(argv, "--endpoint", [endpoint])], env=_env())
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+        checked = 0
+        try:
+            for req, group in zip(requests, groups, strict=True):
+                sock.send_multipart(req.parts)
+                for want in group:
+                    if not sock.poll(int(timeout * 1000)):
+                        raise _differs("the learner", want, None)
+                    got = sock.recv_multipart(copy=False)
+                    if _fingerprint(got) != want.fingerprint():
+                        raise _differs("the learner", want, got)
+                    checked += 1
+            if sock.poll(1000):
+                extra = [bytes(p) for p in sock.recv_multipart()]
+                raise Divergence(f"the learner sent a message the recording does not have: "
+                                 f"{_header(extra)}")
+        finally:
+            sock.close()
+            ctx.term()
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    log(f"learner replay: {len(requests)} requests, {checked} answers byte-identical, "
+        f"{sum(message_type(r.parts) == 'weights' for r in replies)} weight digests reproduced")
+    return checked
+
+
+def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float = 600.0,
+                   log=print) -> int:
+    """Re-run the tracker against the recorded learner; returns messages checked."""
+    header, requests, replies, results = _load(path)
+    groups = group_replies(requests, replies)
+    argv = header.get("meta", {}).get("tracker")
+    if not argv:
+        raise RecordingError(f"{path}: the recording does not say how its tracker was started")
+    if "async" in argv:
+        raise RecordingError(f"{path}: a tracker replay needs a deterministic-mode recording")
+    ctx = zmq.Context()
+    with tempfile.TemporaryDirectory(prefix="delta-replay-") as tmp:
+        endpoint = f"ipc://{tmp}/learner.sock"
+        out = Path(tmp) / "out"
+        cmd = _replace(_replace(_replace(argv, "--endpoint", [endpoint]), "--out", [str(out)]),
+                       "--record", None)
+        cmd = _replace(cmd, "--record-meta", None)
+        if seq_dirs:
+            cmd = _replace(cmd, "--seq", seq_dirs)
+        sock = ctx.socket(zmq.ROUTER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.bind(endpoint)
+        proc = subprocess.Popen([sys.executable, "-m", "tracker_proc", *cmd], env=_env())
+        checked = 0
+        try:
+            for want, group in zip(requests, groups, strict=True):
+                if not sock.poll(int(timeout * 1000)):
+                    raise _differs("the tracker", want, None)
+                ident, *got = sock.recv_multipart(copy=False)
+                if _fingerprint(got) != want.fingerprint():
+                    raise _differs("the tracker", want, got)
+                checked += 1
+                for rep in group:
+                    sock.send_multipart([ident.bytes, *rep.parts])
+            rc = proc.wait(timeout)
+            if rc != 0:
+                raise Divergence(f"the replayed tracker exited with status {rc}")
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            sock.close()
+            ctx.term()
+        for rec in results:
+            name = out / f"{rec.seq}.txt"
+            digest = hashlib.sha256(name.read_bytes()).hexdigest() if name.exists() else "missing"
+            if digest != rec.parts[0].decode():
+                raise Divergence(f"results of {rec.seq!r} differ: recorded sha256 "
+                                 f"{rec.parts[0].decode()}, replayed {digest}")
+    log(f"tracker replay: {checked} tracker messages byte-identical, "
+        f"{len(results)} results files identical")
+    return checked
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m shared.replay", description=__doc__.split("\n\n")[0])
+    p.add_argument("recording")
+    p.add_argument("--side", default="both", choices=["learner", "tracker", "both"])
+    p.add_argument("--seq", nargs="+", help="where the recorded sequences are now, if moved")
+    p.add_argument("--timeout", type=float, default=600.0,
+                   help="seconds to wait for any one message")
+    args = p.parse_args(argv)
+    try:
+        if args.side in ("learner", "both"):
+            replay_learner(args.recording, args.timeout)
+        if args.side in ("tracker", "both"):
+            replay_tracker(args.recording, args.seq, args.timeout)
+    except (Divergence, RecordingError) as exc:
+        print(f"replay FAILED: {exc}", file=sys.stderr)
+        return 1
+    print("replay OK: exact match")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

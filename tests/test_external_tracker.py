@@ -1,0 +1,142 @@
+"""``examples/external_tracker.py``: a client written from docs/PROTOCOL.md alone, against a real
+learner process; plus quick checks of its doc-derived pieces against the reference code."""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.digest import state_digest
+from shared.patches import crop_patches
+from shared.synth import make_sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "external_tracker.py"
+ALLOWED_IMPORTS = {"cv2", "msgpack", "numpy", "zmq"}
+
+
+def _load_example():
+    spec = importlib.util.spec_from_file_location("external_tracker", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the class is built
+    spec.loader.exec_module(module)
+    return module
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _example_env() -> dict[str, str]:
+    """No PYTHONPATH to the repository: the example must not need the project's packages."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    return env
+
+
+def test_example_imports_only_stdlib_zmq_msgpack_numpy_cv2():
+    tree = ast.parse(EXAMPLE.read_text())
+    top = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            top |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            top.add(node.module.split(".")[0])
+    third_party = top - set(sys.stdlib_module_names) - {"__future__"}
+    assert third_party <= ALLOWED_IMPORTS, third_party
+
+
+def test_doc_derived_digest_crop_and_hungarian_match_the_reference():
+    from scipy.optimize import linear_sum_assignment
+
+    ext = _load_example()
+    rng = np.random.default_rng(0)
+    tensors = {"0.weight": rng.random((4, 3, 2, 2), dtype=np.float32),
+               "0.bias": np.arange(4, dtype=">f4"), "s": np.float32(2).reshape(()),
+               "u": np.ones((2, 3), np.uint8)}
+    assert ext.state_digest(tensors) == state_digest(tensors)
+
+    image = rng.integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    boxes = np.array([[1, 1, 10, 10], [-5, -5, 20, 30], [110.5, 80.2, 30, 30],
+                      [200, 10, 5, 5], [50.3, 20.7, 0.2, 7]])
+    ours, kept = ext.crop(image, boxes, 31)
+    ref, ref_kept = crop_patches(image, boxes, 31)
+    np.testing.assert_array_equal(kept, ref_kept)
+    np.testing.assert_array_equal(ours, ref)
+
+    for k in range(200):
+        rows, cols = rng.integers(1, 8, 2)
+        cost = rng.random((rows, cols))
+        if k % 3 == 0:
+            cost = np.round(cost * 3)  # ties
+        pairs = ext.hungarian(cost)
+        r, c = linear_sum_assignment(cost)
+        assert len(pairs) == min(rows, cols)
+        assert len({p[1] for p in pairs}) == len(pairs)
+        assert sum(cost[i, j] for i, j in pairs) == pytest.approx(cost[r, c].sum())
+
+
+def test_example_times_out_clearly_without_a_learner(tmp_path):
+    seq = make_sequence(tmp_path, num_frames=2, num_objects=1)
+    port = _free_port()  # nothing listens here
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLE), "--seq", str(seq), "--endpoint", f"tcp://127.0.0.1:{port}",
+         "--out", str(tmp_path / "out.txt"), "--timeout", "1"],
+        cwd=tmp_path, env=_example_env(), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 3, proc.stderr
+    assert "no welcome from the learner" in proc.stderr
+
+
+@pytest.mark.slow
+def test_external_tracker_against_a_real_learner(tmp_path):
+    # No missed detections: more objects keep full buffers, so the learner takes steps within
+    # 40 frames (about 15 s of learner time on two CPU cores).
+    seq = make_sequence(tmp_path / "data", num_frames=40, num_objects=5, det_miss_rate=0.0)
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    out = tmp_path / "results.txt"
+    learner_log = tmp_path / "learner.log"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    learner = tracker = None
+    with open(learner_log, "wb") as log:
+        try:
+            learner = subprocess.Popen(
+                [sys.executable, "-m", "learner_proc", "--endpoint", endpoint, "--once",
+                 "--threads", "1"], env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            tracker = subprocess.Popen(
+                [sys.executable, str(EXAMPLE), "--seq", str(seq), "--endpoint", endpoint,
+                 "--out", str(out), "--timeout", "60"],
+                cwd=tmp_path, env=_example_env(), stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, text=True)
+            stdout, stderr = tracker.communicate(timeout=150)
+            assert tracker.returncode == 0, f"{stderr}\nlearner:\n{learner_log.read_text()}"
+            # After the example's bye, a --once learner exits by itself.
+            assert learner.wait(timeout=30) == 0, learner_log.read_text()
+        finally:
+            for proc in (tracker, learner):
+                if proc is not None and proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 40
+    rows = [line.split(",") for line in out.read_text().splitlines()]
+    assert rows and all(len(r) == 10 for r in rows)
+    assert summary["rows"] == len(rows) and summary["tracks"] >= 1
+    assert {int(r[0]) for r in rows} <= set(range(1, 41))
+    # Learning was on: the weights changed during the run, and the example saw it happen.
+    assert summary["learner_batches"] >= 1
+    assert len(summary["model_versions"]) > 1
+    assert len(summary["weight_digests"]) > 1
+    assert summary["latest_weights_version"] == max(summary["model_versions"])

@@ -1,0 +1,213 @@
+"""Both real processes on generated sequences: learning, hot swaps, determinism, record/replay.
+
+The golden file ``tests/golden/synth_run.json`` pins the fingerprint of every message of one
+recorded run. To refresh it on purpose (after an intended change to the wire format or to the
+learning arithmetic): ``DELTA_REFRESH_GOLDEN=1 .venv/bin/python -m pytest tests/test_integration.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from shared.digest import state_digest
+from shared.recording import read_recording
+from shared.replay import message_type
+from shared.synth import make_sequence
+from shared.weights import load_pretrained
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = ROOT / "tests" / "golden" / "synth_run.json"
+# A clean detector so that buffers fill quickly: 6 objects x 22 full frames ~ 6 batches.
+SEQ_ARGS = {"name": "SYNTH-G", "num_frames": 40, "num_objects": 6, "seed": 3,
+            "det_miss_rate": 0.0, "false_positive_rate": 0.0}
+
+pytestmark = pytest.mark.slow
+
+
+def env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+
+
+def launch(*args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--threads", "1", *args],
+                          env=env(), capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"launch.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory) -> Path:
+    return make_sequence(tmp_path_factory.mktemp("data"), **SEQ_ARGS)
+
+
+@pytest.fixture(scope="module")
+def recorded_run(seq_dir, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run1")
+    launch("--seq", str(seq_dir), "--out", str(out), "--record", str(out / "run.rec"))
+    return out
+
+
+def run_json(out: Path) -> dict:
+    return json.loads((out / f"{SEQ_ARGS['name']}.run.json").read_text())
+
+
+def test_learner_publishes_and_tracker_swaps_between_frames(recorded_run):
+    report = run_json(recorded_run)
+    pretrained = state_digest(load_pretrained("alexnet3"))
+    assert report["learner"]["batches"] >= 2
+    assert len(report["learner"]["losses"]) == report["learner"]["batches"]
+    swaps = report["swaps"]
+    assert len(swaps) >= 2
+    assert all(s["digest"] != pretrained and s["version"] > 0 for s in swaps)
+    frames = [s["frame"] for s in swaps]
+    versions = [s["version"] for s in swaps]
+    assert frames == sorted(frames) and versions == sorted(versions)
+    # Deterministic mode: buffers fill at frame 19 at the earliest, so with lag 8 nothing can
+    # be applied before frame 27; a swap is applied at the start of a frame, never mid-frame.
+    assert min(frames) >= 19 + 8
+    assert (recorded_run / f"{SEQ_ARGS['name']}.metrics.json").exists()
+
+
+def test_recording_holds_published_weights(recorded_run):
+    header, records = read_recording(recorded_run / "run.rec")
+    assert header["meta"]["learner"] and header["meta"]["tracker"]
+    kinds = [(r.direction, message_type(r.parts)) for r in records]
+    assert kinds[0] == ("t2l", "hello")
+    assert ("l2t", "weights") in kinds and ("t2l", "seq_end") in kinds
+    assert [k for k, _ in kinds].count("result") == 1
+    assert kinds[-1] == ("t2l", "bye")
+
+
+def test_two_deterministic_runs_are_byte_identical(recorded_run, seq_dir, tmp_path):
+    launch("--seq", str(seq_dir), "--out", str(tmp_path))
+    name = f"{SEQ_ARGS['name']}.txt"
+    assert (tmp_path / name).read_bytes() == (recorded_run / name).read_bytes()
+    assert run_json(tmp_path)["swaps"] == run_json(recorded_run)["swaps"]
+
+
+def test_replay_reproduces_every_digest_and_the_results(recorded_run):
+    proc = launch("--replay", str(recorded_run / "run.rec"))
+    assert "replay OK" in proc.stdout
+    assert "weight digests reproduced" in proc.stdout
+
+
+def _corrupt_first_weights(src: Path, dst: Path) -> int:
+    import msgpack
+    header, records = read_recording(src)
+    packer = msgpack.Packer(use_bin_type=True)
+    target = None
+    with open(dst, "wb") as fh:
+        fh.write(packer.pack(header))
+        for r in records:
+            parts = list(r.parts)
+            if target is None and r.direction == "l2t" and message_type(parts) == "weights" \
+                    and r.index > 5:
+                head = msgpack.unpackb(parts[0])
+                head["digest"] = "0" * 64
+                parts[0] = msgpack.packb(head)
+                target = r.index
+            fh.write(packer.pack({"i": r.index, "dir": r.direction, "seq": r.seq,
+                                  "frame": r.frame, "model_version": r.model_version,
+                                  "parts": parts}))
+    assert target is not None
+    return target
+
+
+def test_corrupted_recording_reports_first_divergence(recorded_run, tmp_path):
+    bad = tmp_path / "bad.rec"
+    index = _corrupt_first_weights(recorded_run / "run.rec", bad)
+    proc = subprocess.run([sys.executable, "-m", "shared.replay", str(bad), "--side", "learner"],
+                          env=env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1
+    assert f"first divergence at record {index} (l2t" in proc.stderr
+    assert "digest: recorded '000000" in proc.stderr
+
+
+def fingerprints(rec: Path) -> dict:
+    _, records = read_recording(rec)
+    out: dict[str, list] = {"t2l": [], "l2t": [], "result": []}
+    for r in records:
+        # The position of a learner message is the tracker frame it arrived during: timing,
+        # not content. Only its order among the learner's messages is deterministic.
+        frame = None if r.direction == "l2t" else r.frame
+        out[r.direction].append([message_type(r.parts) if r.direction != "result" else "result",
+                                 r.seq, frame, r.fingerprint()])
+    return out
+
+
+def test_golden_recording_matches(recorded_run):
+    got = {"sequence": SEQ_ARGS, "messages": fingerprints(recorded_run / "run.rec")}
+    if os.environ.get("DELTA_REFRESH_GOLDEN") or not GOLDEN.exists():
+        GOLDEN.parent.mkdir(exist_ok=True)
+        GOLDEN.write_text(json.dumps(got, indent=1) + "\n")
+        if not os.environ.get("DELTA_REFRESH_GOLDEN"):
+            pytest.fail(f"{GOLDEN} did not exist and was written; commit it")
+    want = json.loads(GOLDEN.read_text())
+    assert want["sequence"] == got["sequence"]
+    for direction in ("t2l", "l2t", "result"):
+        w, g = want["messages"][direction], got["messages"][direction]
+        for i, (a, b) in enumerate(zip(w, g, strict=False)):
+            assert a == b, f"{direction} message {i} differs from the golden run: {a} vs {b}"
+        assert len(w) == len(g), f"{direction}: {len(g)} messages, golden has {len(w)}"
+
+
+def test_no_learning_and_bad_inputs(seq_dir, tmp_path):
+    out = tmp_path / "nl"
+    proc = launch("--seq", str(seq_dir), "--out", str(out), "--no-learning")
+    assert "MOTA" in proc.stdout
+    assert run_json(out)["swaps"] == []
+    metrics = json.loads((out / f"{SEQ_ARGS['name']}.metrics.json").read_text())
+    assert set(metrics) >= {"MOTA", "MOTP", "IDF1", "HOTA", "IDSW", "FP", "FN"}
+
+    broken = make_sequence(tmp_path / "broken", **SEQ_ARGS)
+    det = broken / "det" / "det.txt"
+    lines = det.read_text().splitlines()
+    lines[4] = "5,-1,10,20,oops,40,0.9,-1,-1,-1"
+    det.write_text("\n".join(lines) + "\n")
+    proc = launch("--seq", str(broken), "--out", str(tmp_path / "b"), "--no-learning",
+                  check=False)
+    assert proc.returncode == 2 and f"{det}:5: not a number" in proc.stderr
+
+    lines[4] = "5,-1,10,20,30,40,0.9,-1,-1,-1"
+    det.write_text("\n".join(lines) + "\n")
+    (broken / "img1" / "000012.jpg").write_bytes(b"\xff\xd8 truncated")
+    proc = launch("--seq", str(broken), "--out", str(tmp_path / "b"), "--no-learning",
+                  check=False)
+    assert proc.returncode == 2 and "000012.jpg: frame 12" in proc.stderr
+    partial = tmp_path / "b" / f"{SEQ_ARGS['name']}.partial.txt"
+    assert partial.exists()  # what was tracked before the bad frame is kept
+
+
+def test_async_run_finishes_with_learner_stopped(seq_dir, tmp_path):
+    endpoint = f"ipc://{tmp_path}/l.sock"
+    learner = subprocess.Popen([sys.executable, "-m", "learner_proc", "--endpoint", endpoint,
+                                "--threads", "1"], env=env(), stderr=subprocess.PIPE, text=True)
+    try:
+        tracker = subprocess.Popen(
+            [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--out",
+             str(tmp_path), "--endpoint", endpoint, "--mode", "async", "--threads", "1"],
+            env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for line in learner.stderr:  # stop the learner as soon as the stream is connected
+            if "connected" in line:
+                break
+        learner.send_signal(signal.SIGSTOP)
+        t0 = time.monotonic()
+        out, err = tracker.communicate(timeout=300)
+        assert tracker.returncode == 0, err
+        report = run_json(tmp_path)
+        assert report["frames"] == SEQ_ARGS["num_frames"]
+        assert report["dropped"] > 0 and report["sent"] + report["dropped"] == report["frames"]
+        assert report["learner"] is None and report["swaps"] == []
+        assert time.monotonic() - t0 < 120
+    finally:
+        learner.kill()
+        learner.wait()
