@@ -8,6 +8,7 @@ One ROUTER socket serves every stream. Per stream the calls must come in the ord
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import time
@@ -88,10 +89,9 @@ class LearnerServer:
     def serve(self) -> None:
         """Run until stopped (SIGTERM/SIGINT, or the last stream's bye with ``once``)."""
         for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
+            # Outside the main thread (tests run servers in threads) signals stay as they are.
+            with contextlib.suppress(ValueError):
                 signal.signal(sig, self.stop)
-            except ValueError:  # not the main thread (tests run servers in threads)
-                pass
         self.log(f"serving {self.learner.arch} on {self.endpoint}")
         poller = zmq.Poller()
         poller.register(self.sock, zmq.POLLIN)
@@ -114,7 +114,8 @@ class LearnerServer:
         now = time.monotonic()
         for ident, s in list(self.sessions.items()):
             if now - s.last_seen > self.stream_timeout:
-                self.log(f"stream {s.hello.stream!r} silent for {self.stream_timeout:.0f}s: dropped")
+                self.log(f"stream {s.hello.stream!r} silent for {self.stream_timeout:.0f}s: "
+                         "dropped")
                 self._close(ident)
 
     # ---------------------------------------------------------------- sending

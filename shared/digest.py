@@ -9,7 +9,8 @@ import numpy as np
 
 
 def state_digest(state: Mapping[str, np.ndarray]) -> str:
-    """SHA-256 over every tensor's name, dtype, shape and little-endian C-order bytes, in name order.
+    """SHA-256 over every tensor's name, dtype, shape and little-endian C-order bytes, in name
+    order.
 
     Two states have the same digest exactly when they hold the same names with bit-identical values.
     """

@@ -55,7 +55,8 @@ def build_model(arch: str, state: Mapping[str, np.ndarray] | None = None) -> nn.
 
 def load_state(model: nn.Module, state: Mapping[str, np.ndarray]) -> None:
     """Copy numpy tensors into ``model`` in place (strict: names and shapes must all match)."""
-    tensors = {k: torch.from_numpy(np.array(v, dtype=np.float32, copy=True)) for k, v in state.items()}
+    tensors = {k: torch.from_numpy(np.array(v, dtype=np.float32, copy=True))
+               for k, v in state.items()}
     model.load_state_dict(tensors, strict=True)
 
 

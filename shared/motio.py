@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import configparser
 import os
-from collections.abc import Iterable, Sequence as Seq
+from collections.abc import Iterable
+from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,7 +54,8 @@ def read_mot_file(path: str | os.PathLike, min_cols: int = 6) -> np.ndarray:
         if not all(np.isfinite(values)):
             raise MotFormatError(f"{path}:{lineno}: non-finite value in {line[:80]!r}")
         if values[0] < 1 or values[0] != int(values[0]):
-            raise MotFormatError(f"{path}:{lineno}: frame must be a positive integer, got {parts[0]}")
+            raise MotFormatError(
+                f"{path}:{lineno}: frame must be a positive integer, got {parts[0]}")
         rows.append(values + [-1.0] * (10 - len(values)))
     if not rows:
         return np.zeros((0, 10), dtype=np.float64)
@@ -168,7 +170,8 @@ def find_sequences(paths: Iterable[str | os.PathLike]) -> list[Path]:
         elif p.is_dir():
             members = sorted(c for c in p.iterdir() if is_sequence_dir(c))
             if not members:
-                raise MotFormatError(f"{p}: neither a sequence (no det/det.txt) nor a folder of them")
+                raise MotFormatError(
+                    f"{p}: neither a sequence (no det/det.txt) nor a folder of them")
             found.extend(members)
         else:
             raise MotFormatError(f"{p}: no such folder")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Union
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
@@ -76,7 +76,7 @@ class Welcome:
 
 @dataclass(frozen=True)
 class SeqStart:
-    """Tracker → learner: a sequence begins on this stream; ``reset`` restores pretrained weights."""
+    """Tracker → learner: a sequence begins; ``reset`` restores the pretrained weights."""
 
     TYPE: ClassVar[str] = "seq_start"
     stream: str
@@ -203,10 +203,8 @@ class Error:
     about: str = ""
 
 
-Message = Union[
-    Hello, Welcome, SeqStart, Frame, Ack, SeqEnd, SeqDone, Weights, GetWeights, Describe,
-    Descriptors, Bye, Error,
-]
+Message = (Hello | Welcome | SeqStart | Frame | Ack | SeqEnd | SeqDone | Weights | GetWeights
+           | Describe | Descriptors | Bye | Error)
 MESSAGE_TYPES: dict[str, type] = {
     cls.TYPE: cls
     for cls in (Hello, Welcome, SeqStart, Frame, Ack, SeqEnd, SeqDone, Weights, GetWeights,
@@ -286,7 +284,8 @@ def _get(h: Mapping[str, Any], key: str, kind: type | tuple[type, ...], *, defau
         raise ProtocolError(f"{h['type']}: field '{key}' must be int, got bool")
     if not isinstance(value, kind):
         want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
-        raise ProtocolError(f"{h['type']}: field '{key}' must be {want}, got {type(value).__name__}")
+        raise ProtocolError(
+            f"{h['type']}: field '{key}' must be {want}, got {type(value).__name__}")
     return value
 
 
@@ -308,7 +307,8 @@ def _patches(h: Mapping[str, Any], parts: Sequence[Part]) -> np.ndarray:
     count = _nonneg(h, "count", upper=MAX_PATCHES)
     side = _nonneg(h, "patch_size", upper=MAX_PATCH_SIDE)
     if len(parts) != 1:
-        raise ProtocolError(f"{h['type']}: expected 1 patch buffer after the header, got {len(parts)}")
+        raise ProtocolError(
+            f"{h['type']}: expected 1 patch buffer after the header, got {len(parts)}")
     buf = _buf(parts[0])
     expected = count * side * side * 3
     if buf.nbytes != expected:
@@ -323,7 +323,8 @@ def _patches(h: Mapping[str, Any], parts: Sequence[Part]) -> np.ndarray:
 def _float_list(h: Mapping[str, Any], key: str, length: int) -> np.ndarray:
     values = _get(h, key, list)
     if len(values) != length:
-        raise ProtocolError(f"{h['type']}: field '{key}' must hold {length} numbers, got {len(values)}")
+        raise ProtocolError(
+            f"{h['type']}: field '{key}' must hold {length} numbers, got {len(values)}")
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         raise ProtocolError(f"{h['type']}: field '{key}' must hold numbers only")
     arr = np.asarray(values, dtype=np.float64)
@@ -351,7 +352,7 @@ def _weights(h: Mapping[str, Any], parts: Sequence[Part]) -> Weights:
         shape = _get(spec, "shape", list)
         if dtype not in _DTYPES:
             raise ProtocolError(f"weights: tensor '{name}' has unsupported dtype {dtype!r}")
-        if len(shape) > 8 or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d
+        if len(shape) > 8 or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
                                      for d in shape):
             raise ProtocolError(f"weights: tensor '{name}' has a bad shape {shape!r}")
         nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize

@@ -58,7 +58,7 @@ class Recorder:
                  meta: dict | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb")
+        self._fh = open(self.path, "wb")  # noqa: SIM115 - open for the recorder's lifetime
         self._packer = msgpack.Packer(use_bin_type=True)
         self._fh.write(self._packer.pack({"format": FORMAT, "version": FORMAT_VERSION,
                                           "stream": stream, "created_by": side,
@@ -89,7 +89,7 @@ class Recorder:
 
 def read_recording(path: str | os.PathLike) -> tuple[dict, Iterator[Record]]:
     """The header and an iterator over the records; raises :class:`RecordingError`."""
-    fh = open(path, "rb")
+    fh = open(path, "rb")  # noqa: SIM115 - closed by the iterator when it is exhausted
     unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=1 << 30)
     try:
         header = next(unpacker)

@@ -24,7 +24,6 @@ import os
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -230,7 +229,8 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m shared.replay", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m shared.replay",
+                                description=__doc__.split("\n\n")[0])
     p.add_argument("recording")
     p.add_argument("--side", default="both", choices=["learner", "tracker", "both"])
     p.add_argument("--seq", nargs="+", help="where the recorded sequences are now, if moved")

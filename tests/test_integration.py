@@ -2,7 +2,9 @@
 
 The golden file ``tests/golden/synth_run.json`` pins the fingerprint of every message of one
 recorded run. To refresh it on purpose (after an intended change to the wire format or to the
-learning arithmetic): ``DELTA_REFRESH_GOLDEN=1 .venv/bin/python -m pytest tests/test_integration.py``.
+learning arithmetic)::
+
+    DELTA_REFRESH_GOLDEN=1 .venv/bin/python -m pytest tests/test_integration.py
 """
 
 from __future__ import annotations
@@ -201,7 +203,7 @@ def test_async_run_finishes_with_learner_stopped(seq_dir, tmp_path):
                 break
         learner.send_signal(signal.SIGSTOP)
         t0 = time.monotonic()
-        out, err = tracker.communicate(timeout=300)
+        _, err = tracker.communicate(timeout=300)
         assert tracker.returncode == 0, err
         report = run_json(tmp_path)
         assert report["frames"] == SEQ_ARGS["num_frames"]

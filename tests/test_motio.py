@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 
-from shared.motio import (MotFormatError, find_sequences, load_sequence, read_mot_file,
-                          write_results)
+from shared.motio import MotFormatError, find_sequences, load_sequence, read_mot_file, write_results
 from shared.patches import box_pixels, crop_patches
 from shared.synth import make_sequence
 
@@ -37,7 +36,7 @@ def test_load_sequence_and_unreadable_frame(tmp_path):
     assert seq.read_frame(1).shape == (320, 480, 3)
     assert seq.frame_detections(99).shape == (0, 5)
     seq.frame_path(3).write_bytes(b"not a jpeg")
-    with pytest.raises(MotFormatError, match="000003.jpg: frame 3"):
+    with pytest.raises(MotFormatError, match=r"000003\.jpg: frame 3"):
         seq.read_frame(3)
     assert find_sequences([tmp_path]) == [root]
     with pytest.raises(MotFormatError, match="no such folder"):
