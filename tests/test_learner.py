@@ -1,0 +1,70 @@
+"""OnlineLearner driven directly: batching, optimisation steps, reset, ablation flags."""
+
+import numpy as np
+import pytest
+
+from learner_proc.learner import OnlineLearner
+from shared.config import LearnerConfig
+from shared.digest import state_digest
+from shared.weights import load_pretrained
+
+
+@pytest.fixture(scope="module")
+def pretrained():
+    return load_pretrained("alexnet3")
+
+
+def frames(n_frames, n_objects, seed=0):
+    """Near-identical grey objects with noise: buffers extend every frame, and the triplets are
+    hard enough (negatives close to the anchor) for the loss to be positive."""
+    rng = np.random.default_rng(seed)
+    colours = 100 + 20 * np.arange(n_objects)[:, None] + rng.integers(-3, 4, (n_objects, 3))
+    for _ in range(n_frames):
+        noise = rng.integers(-8, 9, (n_objects, 227, 227, 3))
+        yield np.clip(colours[:, None, None, :] + noise, 0, 255).astype(np.uint8)
+
+
+def test_one_step_per_20_triplets_and_leftovers_wait(pretrained):
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=3, batch_size=4))
+    before = state_digest(learner.state())
+    reports = [learner.observe("s", f, p) for f, p in enumerate(frames(6, 3), start=1)]
+    # Buffers are full from frame 3: 3 triplets a frame on frames 3..6 = 12 -> 3 steps of 4.
+    assert [r.triplets for r in reports] == [0, 0, 3, 3, 3, 3]
+    assert learner.batches == 3 and learner.version == 3 and not learner.pending
+    assert [r.trained for r in reports] == [False, False, False, True, True, True]
+    assert all(np.isfinite(learner.losses)) and max(learner.losses) > 0
+    assert state_digest(learner.state()) != before
+
+
+def test_reset_restores_pretrained_and_bumps_version(pretrained):
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=2, batch_size=2))
+    for f, p in enumerate(frames(3, 2), start=1):
+        learner.observe("s", f, p)
+    assert learner.batches >= 1
+    v = learner.version
+    learner.reset()
+    assert learner.version == v + 1
+    assert state_digest(learner.state()) == state_digest(pretrained)
+    assert learner.streams["s"].buffers == []
+
+
+def test_frame_gap_breaks_buffers(pretrained):
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=3), learn=False)
+    gen = frames(4, 2)
+    learner.observe("s", 1, next(gen))
+    learner.observe("s", 2, next(gen))
+    assert max(len(b) for b in learner.streams["s"].buffers) == 2
+    learner.observe("s", 4, next(gen))  # frame 3 never arrived
+    assert max(len(b) for b in learner.streams["s"].buffers) == 1
+    assert learner.streams["s"].gaps == 1
+    assert learner.batches == 0  # learn=False mines but never steps
+
+
+def test_streams_have_their_own_buffers(pretrained):
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=2, batch_size=100))
+    a, b = frames(2, 2, seed=1), frames(2, 3, seed=2)
+    learner.observe("a", 1, next(a))
+    learner.observe("b", 1, next(b))
+    learner.observe("a", 2, next(a))
+    assert len(learner.streams["a"].buffers) == 2 and len(learner.streams["b"].buffers) == 3
+    assert learner.streams["a"].triplets == 2 and len(learner.pending) == 2
