@@ -24,6 +24,7 @@ from shared import protocol as P
 from shared.models import arch_spec, describe
 
 MAX_STREAMS = 64
+MAX_ERROR_CHARS = 1000  # an error reply never echoes a peer's huge value back in full
 LOG = Callable[[str], None]
 
 
@@ -136,6 +137,8 @@ class LearnerServer:
 
     def refuse(self, identity: bytes, code: str, message: str, about: str) -> None:
         self.errors += 1
+        message = message if len(message) <= MAX_ERROR_CHARS else (
+            message[:MAX_ERROR_CHARS] + " [truncated]")
         self.log(f"refused {about or 'message'}: {message}")
         self.send(identity, P.Error(code=code, message=message, about=about))
 
@@ -171,6 +174,10 @@ class LearnerServer:
             msg = P.decode(parts)
         except P.ProtocolError as exc:
             self.refuse(identity, "bad_message", str(exc), "")
+            return
+        except Exception as exc:  # a decoder bug must not take down every stream
+            self.log(traceback.format_exc())
+            self.refuse(identity, "bad_message", f"undecodable message ({type(exc).__name__})", "")
             return
         session = self.sessions.get(identity)
         if session is not None:

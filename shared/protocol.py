@@ -14,6 +14,8 @@ touching any state.
 from __future__ import annotations
 
 import dataclasses
+import math
+import reprlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -267,6 +269,16 @@ def encode(msg: Message) -> list[Part]:
 # --------------------------------------------------------------------------------------------
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother, _REPR.maxlist = 3, 60, 60, 8
+
+
+def _show(value: Any) -> str:
+    """A short repr of a peer's value for an error message: bounded in size and depth, so a
+    hostile header can neither blow up the reply nor recurse without end."""
+    return _REPR.repr(value)
+
+
 def _buf(part: Part) -> memoryview:
     """A read-only view of a part without copying (zmq.Frame, bytes or memoryview)."""
     return memoryview(getattr(part, "buffer", part)).cast("B")
@@ -351,11 +363,11 @@ def _weights(h: Mapping[str, Any], parts: Sequence[Part]) -> Weights:
         dtype = _get(spec, "dtype", str)
         shape = _get(spec, "shape", list)
         if dtype not in _DTYPES:
-            raise ProtocolError(f"weights: tensor '{name}' has unsupported dtype {dtype!r}")
-        if len(shape) > 8 or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+            raise ProtocolError(f"weights: tensor '{name}' has unsupported dtype {_show(dtype)}")
+        if len(shape) > 8 or not all(type(d) is int and 0 <= d <= MAX_TENSOR_BYTES
                                      for d in shape):
-            raise ProtocolError(f"weights: tensor '{name}' has a bad shape {shape!r}")
-        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+            raise ProtocolError(f"weights: tensor '{name}' has a bad shape {_show(shape)}")
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize  # exact ints: no int64 wrap-around
         buf = _buf(part)
         if nbytes > MAX_TENSOR_BYTES or buf.nbytes != nbytes:
             raise ProtocolError(f"weights: tensor '{name}' has {buf.nbytes} bytes, shape {shape} "
@@ -392,12 +404,12 @@ def decode(parts: Sequence[Part]) -> Message:
         raise ProtocolError(f"header is not valid msgpack: {type(exc).__name__}: {exc}") from None
     if not isinstance(h, dict):
         raise ProtocolError(f"header must be a msgpack map, got {type(h).__name__}")
-    if h.get("v") != PROTOCOL_VERSION or isinstance(h.get("v"), bool):
-        raise ProtocolError(f"unsupported protocol version {h.get('v')!r}, "
+    if type(h.get("v")) is not int or h["v"] != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported protocol version {_show(h.get('v'))}, "
                             f"this peer speaks {PROTOCOL_VERSION}")
     kind = h.get("type")
     if not isinstance(kind, str) or kind not in MESSAGE_TYPES:
-        raise ProtocolError(f"unknown message type {kind!r}")
+        raise ProtocolError(f"unknown message type {_show(kind)}")
     rest = parts[1:]
     if kind not in ("frame", "describe", "descriptors", "weights") and rest:
         raise ProtocolError(f"{kind}: takes no buffers, got {len(rest)}")

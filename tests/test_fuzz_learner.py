@@ -7,13 +7,14 @@ that call-order errors are exercised. Every refused message must be answered wit
 and leave the learner exactly as it was; memory must stay flat; and afterwards a good stream
 must still train.
 
-Known decoder crashes (see the ``xfail`` tests at the bottom) are kept out of the bulk corpus so
-that the rest of it can run; they stay pinned down by those tests until fixed.
+The edge cases at the bottom pin down decoder bugs found this way (a crash of the serve loop,
+error replies over the header limit, a float accepted as the protocol version).
 """
 
 from __future__ import annotations
 
 import gc
+import itertools
 import random
 import shutil
 import tempfile
@@ -606,11 +607,13 @@ def call_order_messages(rng: random.Random, peers: Peers, h: Harness) -> tuple[z
 
 def bulk_messages(rng: random.Random, peers: Peers, h: Harness, count: int):
     corpus = structured_corpus()
+    rng.shuffle(corpus)
+    entries = itertools.cycle(corpus)  # ~1800 draws: every entry at least once
     templates = [pack(valid_parts(k)[0]) for k in KINDS if k != "hello"]
-    for i in range(count):
+    for _ in range(count):
         r = rng.random()
         if r < 0.35:
-            what, parts = corpus[i % len(corpus)] if i < len(corpus) else rng.choice(corpus)
+            what, parts = next(entries)
             yield rng.choice(peers.all), parts, what
         elif r < 0.55:
             yield call_order_messages(rng, peers, h)
@@ -642,14 +645,12 @@ def test_bulk_garbage_then_a_good_stream_trains(harness, peers, tmp_path, capsys
     pretrained_digest = state_digest(h.learner.state())
     assert pretrained_digest == state_digest(h.learner._pretrained)
     rng = random.Random(20240611)
-    kinds: dict[str, int] = {}
     sent = 0
 
     def throw(messages) -> None:
         nonlocal sent
         for sock, parts, what in messages:
             expect_refused(h, sock, parts, what)
-            kinds[what.split(" ", 1)[0]] = kinds.get(what.split(" ", 1)[0], 0) + 1
             sent += 1
 
     def oversized():
@@ -775,7 +776,7 @@ def run_good_stream(h: Harness, tmp_path: Path, pretrained_digest: str, frames: 
     return done
 
 
-# ------------------------------------------------------------------------------------ known bugs
+# -------------------------------------------------------------------- edge cases, fixed bugs
 
 
 @pytest.fixture
@@ -797,8 +798,7 @@ def _survives(h: Harness, parts: list[bytes]) -> None:
     assert isinstance(h.ask(sock, hello_parts("after")), P.Welcome)
 
 
-@pytest.mark.xfail(strict=True, reason="core bug: weights shapes whose int64 product wraps make "
-                   "decode raise ValueError, which LearnerServer.handle does not catch")
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 @pytest.mark.parametrize("shape", [[2**32, 2**32], [2**62, 4], [0, 2**63], [2**31, 2**31, 0]])
 def test_weights_header_with_overflowing_shape_does_not_kill_learner(fresh, shape):
     head = pack({"v": 1, "type": "weights", "model": ARCH, "version": 1, "digest": "x",
@@ -806,23 +806,17 @@ def test_weights_header_with_overflowing_shape_does_not_kill_learner(fresh, shap
     _survives(fresh, [head, b""])
 
 
-@pytest.mark.xfail(strict=True, reason="core bug: repr() of a deeply nested 'v' or 'type' in "
-                   "decode's error message raises RecursionError, which handle does not catch")
 @pytest.mark.parametrize("key", [b"\xa1v", b"\xa4type"])
 def test_deeply_nested_header_does_not_kill_learner(fresh, key):
     rest = b"\xa4type\xa3bye" if key == b"\xa1v" else b"\xa1v\x01"
     _survives(fresh, [b"\x82" + rest + key + b"\x91" * 1010 + b"\xc0"])
 
 
-@pytest.mark.xfail(strict=True, reason="core bug: decode accepts the float 1.0 as protocol "
-                   "version 1")
 def test_float_protocol_version_is_refused():
     with pytest.raises(P.ProtocolError, match="version"):
         P.decode([pack({"v": 1.0, "type": "bye", "stream": "s"})])
 
 
-@pytest.mark.xfail(strict=True, reason="core bug: describe of zero patches answers an "
-                   "'internal' error (describe() returns shape (0, 0), reshape(0, -1) fails)")
 def test_describe_without_patches_answers_no_descriptors(fresh):
     sock = fresh.dealer()
     assert isinstance(fresh.ask(sock, hello_parts("d")), P.Welcome)
@@ -832,9 +826,6 @@ def test_describe_without_patches_answers_no_descriptors(fresh):
     assert reply.descriptors.shape == (0, SPEC.dim)
 
 
-@pytest.mark.xfail(strict=True, reason="core bug: error replies echo the offending value "
-                   "unabridged, so a header near the limit is answered by an error over it, "
-                   "which no peer can decode")
 @pytest.mark.parametrize("field", ["type", "v", "dtype"])
 def test_error_reply_stays_within_the_header_limit(fresh, field):
     def head(value: str) -> dict:

@@ -59,6 +59,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     if link:
         link.model_version = 0
         link.start_sequence(seq.name, reset=True)
+        sent0, dropped0 = link.stats.sent, link.stats.dropped
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     start = time.perf_counter()
     try:
@@ -92,7 +93,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     if link:
         done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
-        report.sent, report.dropped = link.stats.sent, link.stats.dropped
+        report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
     rows = tracker.results()
     report.tracks = len({r[1] for r in rows})
     result_path = out_dir / f"{seq.name}.txt"
