@@ -11,7 +11,6 @@ setup: $(VENV)/.installed
 # Reinstall only when the dependency list changes.
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
 	touch $@
 

@@ -53,19 +53,16 @@ class LearnerServer:
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
     once : exit after the last stream says bye (how ``launch.py`` runs it)
     stream_timeout : seconds of silence after which a stream is dropped
-    record : called with ``(direction, identity, parts)`` for every message in or out
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
                  stream_timeout: float = 600.0, log: LOG = _stderr,
-                 record: Callable[[str, bytes, list], None] | None = None,
                  context: zmq.Context | None = None) -> None:
         self.learner = learner
         self.spec = arch_spec(learner.arch)
         self.once = once
         self.stream_timeout = stream_timeout
         self.log = log
-        self.record = record
         self.ctx = context or zmq.Context.instance()
         self.sock = self.ctx.socket(zmq.ROUTER)
         self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # unreachable peers raise, not vanish
@@ -123,8 +120,6 @@ class LearnerServer:
 
     def send(self, identity: bytes, msg: P.Message | list) -> None:
         parts = msg if isinstance(msg, list) else P.encode(msg)
-        if self.record:
-            self.record("out", identity, parts)
         try:
             self.sock.send_multipart([identity, *parts], copy=False, flags=zmq.NOBLOCK)
         except zmq.Again:
@@ -168,8 +163,6 @@ class LearnerServer:
 
     def handle(self, identity: bytes, parts: list) -> None:
         """Decode, validate and act on one message; never raises for a bad message."""
-        if self.record:
-            self.record("in", identity, parts)
         try:
             msg = P.decode(parts)
         except P.ProtocolError as exc:

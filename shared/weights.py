@@ -815,14 +815,15 @@ def load_pretrained(
     if cache_path.is_file():
         reason = None
         try:
-            digest = state_digest(load_npz(cache_path))
+            cached = load_npz(cache_path)
+            digest = state_digest(cached)
             if digest != pinned:
                 reason = f"digest {_short(digest)} is not the pinned {_short(pinned)}"
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             reason = f"unreadable ({exc})"
         if reason is None:
             log(f"weights: {arch} from cache {cache_path}: ok, digest {_short(pinned)}")
-            return _check_state(arch, load_npz(cache_path), str(cache_path))
+            return _check_state(arch, cached, str(cache_path))
         log(f"weights: cache {cache_path}: {reason}; deleting and refetching")
         failures.append(f"cache {cache_path}: {reason} (deleted)")
         try:
