@@ -15,6 +15,7 @@ Two policies decide when published weights are applied:
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ class LinkStats:
     weights_received: int = 0
     refused: int = 0
     fetched: int = 0  # weights asked for with get_weights because they were not pushed to us
+    malformed: int = 0  # messages from the learner that failed validation, dropped
     errors: list[str] = field(default_factory=list)
 
 
@@ -104,7 +106,13 @@ class LearnerLink:
         try:
             msg = P.decode(parts)
         except P.ProtocolError as exc:
-            raise LearnerError(f"the learner sent a malformed message: {exc}") from None
+            # Dropped, never fatal by itself: a lost ack ends in a timeout naming the frame,
+            # lost weights are fetched again (weights_due).
+            self.stats.malformed += 1
+            self.stats.errors.append(f"malformed message from the learner: {exc}")
+            print(f"[tracker] dropped a malformed message from the learner: {exc}",
+                  file=sys.stderr, flush=True)
+            return True
         if isinstance(msg, P.Weights):
             self.stats.weights_received += 1
             if msg.model != self.hello.model:

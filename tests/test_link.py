@@ -1,0 +1,95 @@
+"""The tracker's learner link against a scripted stand-in learner (no CNN involved)."""
+
+import threading
+
+import numpy as np
+import pytest
+import zmq
+
+from shared import protocol as P
+from tracker_proc.link import LearnerError, LearnerLink
+
+HELLO = P.Hello(stream="t", model="alexnet3", patch_size=4, norm="imagenet")
+
+
+def weights(version):
+    return P.weights_message("alexnet3", version, {"w": np.full(3, version, np.float32)})
+
+
+class FakeLearner(threading.Thread):
+    """Answers like the learner: welcome, weights v1 + ack 0 on seq_start; on frame 2 a
+    malformed message, then weights v2 and the ack; acks for every other frame."""
+
+    def __init__(self, ctx, endpoint, push_v2=True):
+        super().__init__(daemon=True)
+        self.sock = ctx.socket(zmq.ROUTER)
+        self.sock.bind(endpoint)
+        self.push_v2 = push_v2
+        self.version = 1
+
+    def send(self, ident, msg):
+        self.sock.send_multipart([ident, *P.encode(msg)])
+
+    def run(self):
+        while True:
+            ident, *parts = self.sock.recv_multipart()
+            msg = P.decode(parts)
+            if isinstance(msg, P.Hello):
+                self.send(ident, P.Welcome(stream="t", model="alexnet3", patch_size=4,
+                                           norm="imagenet", model_version=0, digest="",
+                                           batch_size=20, buffer_length=19))
+            elif isinstance(msg, P.SeqStart):
+                self.send(ident, weights(1))
+                self.send(ident, P.Ack(stream="t", seq=msg.seq, frame=0, model_version=1))
+            elif isinstance(msg, P.Frame):
+                if msg.frame == 2:
+                    self.sock.send_multipart([ident, b"\x93garbage"])
+                    self.version = 2
+                    if self.push_v2:
+                        self.send(ident, weights(2))
+                self.send(ident, P.Ack(stream="t", seq=msg.seq, frame=msg.frame,
+                                       model_version=self.version))
+            elif isinstance(msg, P.GetWeights):
+                self.send(ident, weights(self.version))
+            elif isinstance(msg, P.SeqEnd):
+                self.send(ident, P.SeqDone(stream="t", seq=msg.seq, frames=msg.frames,
+                                           triplets=0, batches=1, model_version=self.version))
+            elif isinstance(msg, P.Bye):
+                self.sock.close(0)
+                return
+
+
+@pytest.mark.parametrize("push_v2", [True, False])
+def test_deterministic_link_applies_the_acknowledged_version(tmp_path, push_v2):
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/l.sock"
+    fake = FakeLearner(ctx, endpoint, push_v2)
+    fake.start()
+    link = LearnerLink(endpoint, HELLO, mode="deterministic", lag=2, timeout=10, context=ctx)
+    link.connect()
+    link.start_sequence("s")
+    empty = np.zeros((0, 4, 4, 3), np.uint8)
+    applied = {}
+    for frame in range(1, 7):
+        link.send_frame(frame, np.zeros((0, 4)), empty)
+        w = link.weights_due(frame)
+        if w is not None:
+            applied[frame] = w.version
+            link.model_version = w.version
+    # v1 (seq_start) from frame 1; v2, finished while frame 2 was processed, at frame 2 + lag.
+    assert applied == {1: 1, 4: 2}
+    assert link.stats.malformed == 1  # dropped and counted, not fatal
+    assert link.stats.fetched == (0 if push_v2 else 1)  # never pushed: asked for
+    assert link.end_sequence(6).batches == 1
+    link.close()
+    fake.join(5)
+    ctx.term()
+
+
+def test_deterministic_link_times_out_naming_what_it_waited_for(tmp_path):
+    ctx = zmq.Context()
+    link = LearnerLink(f"ipc://{tmp_path}/nobody.sock", HELLO, timeout=0.5, context=ctx)
+    with pytest.raises(LearnerError, match="no welcome from the learner within 0s"):
+        link.connect()
+    link.close()
+    ctx.term()
