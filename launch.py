@@ -95,11 +95,35 @@ def main(argv: list[str] | None = None) -> int:
             meta = {"learner": learner_cmd[3:], "tracker": tracker_cmd[3:]}
             tracker_cmd += ["--record", args.record, "--record-meta", json.dumps(meta)]
         learner = subprocess.Popen(learner_cmd, env=env)
+        tracker = subprocess.Popen([*tracker_cmd, "--endpoint", endpoint], env=env)
         try:
-            rc = subprocess.call([*tracker_cmd, "--endpoint", endpoint], env=env)
+            rc = _supervise(tracker, learner)
         finally:
+            if tracker.poll() is None:
+                tracker.kill()
+                tracker.wait()
             _stop(learner, graceful=args.mode == "deterministic")
     return rc
+
+
+def _supervise(tracker: subprocess.Popen, learner: subprocess.Popen) -> int:
+    """Wait for the tracker; if the learner dies first, stop the tracker at once rather than
+    letting it wait out its timeout (its partial results are kept)."""
+    while True:
+        try:
+            return tracker.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            pass
+        code = learner.poll()
+        if code is not None and code != 0:
+            print(f"[launch] error: the learner exited with status {code}; stopping the tracker",
+                  file=sys.stderr)
+            tracker.terminate()  # SIGTERM: the tracker writes its partial results
+            try:
+                tracker.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                tracker.kill()
+            return 3
 
 
 def _stop(proc: subprocess.Popen, graceful: bool) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -69,6 +70,8 @@ def summary_line(report) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    # SIGTERM unwinds like an exception, so the rows tracked so far reach <name>.partial.txt.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     device = configure_torch(args.device, args.threads, args.seed)
     from shared import protocol as P
     from shared.models import arch_spec
