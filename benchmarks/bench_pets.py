@@ -8,8 +8,9 @@ Runs, each printing its figures:
   MOTA 56.6 / IDF1 30.7 / IDSW 137 (tolerance 1.5 MOTA points)
 - ``learning``: DELTA in deterministic mode, against MOTA 55.5 / IDF1 32.0 / IDSW 103
   (tolerance 2.5), run twice to check the results are byte-identical
-- ``async-stopped``: async mode with the learner SIGSTOPped once connected; its fps should
-  match the no-learning run's
+- ``async-stopped``: async mode with the learner SIGSTOPped once connected, alternated three
+  times with a no-learning run on the same frames (this machine's speed drifts by 30% from
+  minute to minute, so only interleaved medians compare); the medians should match
 - ``replay``: a recorded 200-frame deterministic run replayed on both sides, then a corrupted
   copy, which must be reported with its first divergence
 
@@ -60,15 +61,24 @@ def check_accuracy(label: str, rep: dict, failures: list[str]) -> None:
                         f"{ref['MOTA']}")
 
 
-def run_async_stopped(seq: Path, out: Path) -> dict:
+def run_no_learning(seq: Path, out: Path, max_frames: int) -> dict:
+    subprocess.run([sys.executable, "-m", "tracker_proc", "--seq", str(seq), "--out", str(out),
+                    "--max-frames", str(max_frames)], env=env(), check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return report(out, seq.name)
+
+
+def run_async_stopped(seq: Path, out: Path, max_frames: int | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         endpoint = f"ipc://{tmp}/l.sock"
         learner = subprocess.Popen([sys.executable, "-m", "learner_proc", "--endpoint",
                                     endpoint], env=env(), stderr=subprocess.PIPE, text=True)
         try:
+            frames = ["--max-frames", str(max_frames)] if max_frames else []
             tracker = subprocess.Popen([sys.executable, "-m", "tracker_proc", "--seq", str(seq),
                                         "--out", str(out), "--endpoint", endpoint, "--mode",
-                                        "async"], env=env())
+                                        "async", *frames], env=env(),
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             for line in learner.stderr:
                 if "connected" in line:
                     break
@@ -119,14 +129,19 @@ def main() -> int:
             failures.append("learning: two deterministic runs differ")
 
     if "async-stopped" in todo:
-        rep = run_async_stopped(args.seq, args.out / "async-stopped")
-        fps["async-stopped"] = rep["fps"]
-        print(f"async-stopped: {rep['frames']} frames at {rep['fps']:.2f} frames/s, "
-              f"{rep['sent']} observations sent, {rep['dropped']} dropped, "
-              f"MOTA {rep['metrics']['MOTA']:.1f}")
-        if "no-learning" in fps and rep["fps"] < 0.85 * fps["no-learning"]:
-            failures.append(f"async-stopped: {rep['fps']:.2f} frames/s, no-learning ran at "
-                            f"{fps['no-learning']:.2f}")
+        n = 400
+        pairs = [(run_no_learning(args.seq, args.out / "alt-no-learning", n)["fps"],
+                  run_async_stopped(args.seq, args.out / "async-stopped", n))
+                 for _ in range(3)]
+        base = sorted(p[0] for p in pairs)[1]
+        stopped = sorted(p[1]["fps"] for p in pairs)[1]
+        rep = pairs[-1][1]
+        print(f"async-stopped: {n} frames, median {stopped:.2f} frames/s against no-learning "
+              f"{base:.2f} in alternation (runs: "
+              + ", ".join(f"{a:.1f}/{b['fps']:.1f}" for a, b in pairs)
+              + f"); last run {rep['sent']} observations sent, {rep['dropped']} dropped")
+        if stopped < 0.85 * base:
+            failures.append(f"async-stopped: {stopped:.2f} frames/s, no-learning {base:.2f}")
 
     if "replay" in todo:
         out = args.out / "replay"
