@@ -43,6 +43,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not args.seq and not args.replay:
         p.error("--seq is required (or --replay FILE)")
+    if args.record and args.no_learning:
+        p.error("--record: with --no-learning nothing crosses the wire")
     return args
 
 
