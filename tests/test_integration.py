@@ -213,3 +213,22 @@ def test_async_run_finishes_with_learner_stopped(seq_dir, tmp_path):
     finally:
         learner.kill()
         learner.wait()
+
+
+def test_folder_of_sequences_runs_in_order_with_a_reset_between(tmp_path):
+    data = tmp_path / "data"
+    for name, seed in (("SEQ-A", 1), ("SEQ-B", 2)):
+        make_sequence(data, **{**SEQ_ARGS, "name": name, "seed": seed, "num_frames": 32})
+    out = tmp_path / "out"
+    launch("--seq", str(data), "--out", str(out))
+    a = json.loads((out / "SEQ-A.run.json").read_text())
+    b = json.loads((out / "SEQ-B.run.json").read_text())
+    pretrained = state_digest(load_pretrained("alexnet3"))
+    assert a["learner"]["batches"] >= 1 and b["learner"]["batches"] >= 1
+    # Each sequence starts from the pretrained model: B's first entry is the tracker's own
+    # reset away from A's trained weights, before any frame of B was described.
+    assert b["swaps"][0] == {"frame": 1, "version": 0, "digest": pretrained}
+    assert all(s["digest"] != pretrained for s in b["swaps"][1:])
+    assert b["learner"]["frames"] == 32 and len(b["learner"]["losses"]) == b["learner"]["batches"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"SEQ-A", "SEQ-B"}
