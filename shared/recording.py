@@ -43,12 +43,18 @@ class Record:
     parts: list[bytes]
 
     def fingerprint(self) -> str:
-        """SHA-256 over the parts: equal exactly when the message is byte-identical."""
-        h = hashlib.sha256()
-        for p in self.parts:
-            h.update(len(p).to_bytes(8, "little"))
-            h.update(p)
-        return h.hexdigest()
+        return fingerprint(self.parts)
+
+
+def fingerprint(parts: list) -> str:
+    """SHA-256 over each part's 8-byte little-endian length and bytes: equal exactly when two
+    messages are byte-identical. Takes bytes, memoryviews or zmq.Frames."""
+    h = hashlib.sha256()
+    for part in parts:
+        view = memoryview(getattr(part, "buffer", part)).cast("B")
+        h.update(view.nbytes.to_bytes(8, "little"))
+        h.update(view)
+    return h.hexdigest()
 
 
 class Recorder:

@@ -29,7 +29,7 @@ from pathlib import Path
 import msgpack
 import zmq
 
-from shared.recording import Record, RecordingError, read_recording
+from shared.recording import Record, RecordingError, fingerprint, read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 # Replies that close the answer to one request; weights pushed before an ack do not.
@@ -57,11 +57,6 @@ def _header(parts: list[bytes]) -> dict:
     if isinstance(head, dict) and head.get("type") == "weights":
         head.pop("tensors", None)
     return head if isinstance(head, dict) else {"header": repr(head)[:80]}
-
-
-def _fingerprint(parts: list) -> str:
-    return Record(0, "", "", 0, 0, [bytes(memoryview(getattr(p, "buffer", p)).cast("B"))
-                                    for p in parts]).fingerprint()
 
 
 def group_replies(requests: list[Record], replies: list[Record]) -> list[list[Record]]:
@@ -155,7 +150,7 @@ def replay_learner(path: str, timeout: float = 600.0, log=print) -> int:
                     if not sock.poll(int(timeout * 1000)):
                         raise _differs("the learner", want, None)
                     got = sock.recv_multipart(copy=False)
-                    if _fingerprint(got) != want.fingerprint():
+                    if fingerprint(got) != want.fingerprint():
                         raise _differs("the learner", want, got)
                     checked += 1
             if sock.poll(1000):
@@ -204,7 +199,7 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
                 if not sock.poll(int(timeout * 1000)):
                     raise _differs("the tracker", want, None)
                 ident, *got = sock.recv_multipart(copy=False)
-                if _fingerprint(got) != want.fingerprint():
+                if fingerprint(got) != want.fingerprint():
                     raise _differs("the tracker", want, got)
                 checked += 1
                 for rep in group:

@@ -189,12 +189,8 @@ class LearnerLink:
         acknowledged and returns the version named there. Async: the newest weights received.
         """
         if self.mode == "async":
-            self._drain()
-            if not self._weights:
-                return None
-            newest = self._weights.pop(max(self._weights))
-            self._weights.clear()
-            return newest
+            self._drain()  # _receive keeps only the newest weights in async mode
+            return self._weights.pop(max(self._weights)) if self._weights else None
         target = frame - self.lag
         if target < first_frame:
             target = 0  # the seq_start acknowledgement

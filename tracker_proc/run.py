@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from shared import protocol as P
 from shared.config import TrackerConfig
 from shared.metrics import evaluate
 from shared.models import arch_spec
@@ -77,7 +76,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                 link.send_frame(frame, boxes, patches)
                 weights = link.weights_due(frame)
                 if weights is not None:
-                    if _apply(describer, weights):
+                    if describer.swap(weights.tensors, weights.version, weights.digest):
                         tracker.redescribe(describer.describe)
                         report.swaps.append({"frame": frame, "version": weights.version,
                                              "digest": weights.digest})
@@ -107,7 +106,3 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                                                           + "\n")
     (out_dir / f"{seq.name}.run.json").write_text(json.dumps(asdict(report), indent=2) + "\n")
     return report
-
-
-def _apply(describer: HotSwapDescriber, weights: P.Weights) -> bool:
-    return describer.swap(weights.tensors, weights.version, weights.digest)
