@@ -26,8 +26,7 @@ ROOT = Path(__file__).resolve().parent
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="launch.py", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        prog="launch.py", description=__doc__.split("\n\n")[0])
     add_tracker_args(p, seq_required=False)
     p.add_argument("--no-learning", action="store_true",
                    help="ablation: no learner, the pretrained descriptor throughout")

@@ -20,23 +20,27 @@ def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> N
     p.add_argument("--out", default="out", metavar="DIR",
                    help="where <sequence>.txt (and .metrics.json, .run.json) go (default: out)")
     p.add_argument("--model", default="alexnet3", choices=["alexnet3", "vgg16"],
-                   help="descriptor CNN: AlexNet conv features (paper default) or VGG-16's")
+                   help="descriptor CNN: AlexNet conv features (default, as in the paper) or "
+                        "VGG-16's")
     p.add_argument("--mode", default="deterministic", choices=["deterministic", "async"],
                    help="deterministic: results are a pure function of inputs, flags and seed "
                         "(weights finished at frame t are applied at frame t+LAG); async: the "
-                        "tracker never waits, observations are dropped when the learner lags")
+                        "tracker never waits, observations are dropped when the learner lags "
+                        "(default: deterministic)")
     p.add_argument("--lag", type=int, default=8,
-                   help="deterministic mode: frames the tracker may run ahead of the learner")
+                   help="deterministic mode: frames the tracker may run ahead of the learner "
+                        "(default: 8)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="stop each sequence after N frames (scored on those frames)")
-    p.add_argument("--seed", type=int, default=0, help="seed for torch and random negatives")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed for torch and random negatives (default: 0)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
-                   help="where the CNNs run (auto: CUDA when available)")
+                   help="where the CNNs run (default auto: CUDA when available)")
     p.add_argument("--weights", metavar="PATH",
                    help="pretrained weights to start from: .npz of torchvision 'features' "
                         "tensors or a torchvision .pth; default: ImageNet, fetched and cached")
     p.add_argument("--threads", type=int, default=0,
-                   help="torch threads per process (0: half the cores)")
+                   help="torch threads per process (default 0: half the cores)")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
