@@ -182,7 +182,7 @@ class LearnerLink:
             self.stats.dropped += 1
         return ok
 
-    def weights_due(self, frame: int, first_frame: int = 1) -> P.Weights | None:
+    def weights_due(self, frame: int) -> P.Weights | None:
         """The weights to use from frame ``frame`` on, or None to keep the current ones.
 
         Deterministic: blocks until frame ``frame - lag`` (or the sequence start) is
@@ -191,9 +191,7 @@ class LearnerLink:
         if self.mode == "async":
             self._drain()  # _receive keeps only the newest weights in async mode
             return self._weights.pop(max(self._weights)) if self._weights else None
-        target = frame - self.lag
-        if target < first_frame:
-            target = 0  # the seq_start acknowledgement
+        target = max(frame - self.lag, 0)  # 0: the seq_start acknowledgement
         self._wait(lambda: target in self._acks, f"acknowledgement of frame {target}")
         self._drain()
         version = self._acks[target]
