@@ -93,3 +93,27 @@ def test_deterministic_link_times_out_naming_what_it_waited_for(tmp_path):
         link.connect()
     link.close()
     ctx.term()
+
+
+def test_async_link_never_waits_on_an_absent_learner(tmp_path, monkeypatch):
+    import time
+
+    import tracker_proc.link as link_module
+
+    monkeypatch.setattr(link_module, "HANDSHAKE_WAIT", 0.3)
+    ctx = zmq.Context()
+    link = LearnerLink(f"ipc://{tmp_path}/nobody.sock", HELLO, mode="async", timeout=300,
+                       context=ctx)
+    t0 = time.monotonic()
+    assert link.connect() is None
+    link.start_sequence("s")
+    patches = np.zeros((1, 4, 4, 3), np.uint8)
+    for frame in range(1, 41):
+        link.send_frame(frame, np.zeros((1, 4)), patches)
+        assert link.weights_due(frame) is None
+    assert link.end_sequence(40, wait=0.1) is None
+    assert time.monotonic() - t0 < 5
+    # The queue holds QUEUE_FRAMES messages (hello and seq_start among them); the rest drop.
+    assert link.stats.dropped > 0 and link.stats.sent + link.stats.dropped == 40
+    link.close()
+    ctx.term()

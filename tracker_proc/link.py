@@ -26,6 +26,7 @@ import zmq
 from shared import protocol as P
 
 QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
+HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
 
 
 class LearnerError(RuntimeError):
@@ -109,7 +110,6 @@ class LearnerLink:
             # Dropped, never fatal by itself: a lost ack ends in a timeout naming the frame,
             # lost weights are fetched again (weights_due).
             self.stats.malformed += 1
-            self.stats.errors.append(f"malformed message from the learner: {exc}")
             print(f"[tracker] dropped a malformed message from the learner: {exc}",
                   file=sys.stderr, flush=True)
             return True
@@ -150,18 +150,27 @@ class LearnerLink:
 
     # ------------------------------------------------------------ protocol
 
-    def connect(self) -> P.Welcome:
-        """Handshake; raises :class:`LearnerError` when the learner refuses or never answers."""
+    def connect(self) -> P.Welcome | None:
+        """Handshake; raises :class:`LearnerError` when the learner refuses it.
+
+        Deterministic mode also fails when no welcome comes within ``timeout``. Async mode waits
+        at most ``HANDSHAKE_WAIT`` seconds and then goes on without one: the hello is queued
+        ahead of every frame, so a learner that is merely slow or stopped still serves the
+        stream in order once it runs, and the tracker never waits on it.
+        """
         self._send(self.hello)
-        try:
-            self._wait(lambda: self.welcome is not None, "welcome")
-        except LearnerError as exc:
-            if self.stats.errors:
-                raise LearnerError(f"the learner refused the handshake: {self.stats.errors[-1]}"
-                                   ) from None
-            raise exc
-        if self.mode == "async" and self.stats.errors:
+        wait = self.timeout if self.mode == "deterministic" else min(self.timeout,
+                                                                      HANDSHAKE_WAIT)
+        deadline = time.monotonic() + wait
+        while self.welcome is None and not self.stats.errors and time.monotonic() < deadline:
+            self._receive(100)
+        if self.stats.errors:
             raise LearnerError(f"the learner refused the handshake: {self.stats.errors[-1]}")
+        if self.welcome is None:
+            if self.mode == "deterministic":
+                raise LearnerError(f"no welcome from the learner within {self.timeout:.0f}s")
+            print(f"[tracker] no welcome from the learner within {wait:.0f}s; going on "
+                  "without it (async)", file=sys.stderr, flush=True)
         return self.welcome
 
     def start_sequence(self, seq: str, reset: bool = True) -> None:
