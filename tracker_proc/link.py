@@ -136,13 +136,21 @@ class LearnerLink:
                                    f"{msg.message}")
         return True
 
-    def _wait(self, ready: Callable[[], bool], what: str) -> None:
-        deadline = time.monotonic() + self.timeout
+    def _wait(self, ready: Callable[[], bool], what: str, limit: float | None = None,
+              fail: bool = True) -> bool:
+        """Take in messages until ``ready()``, for at most ``limit`` seconds (default: the
+        link's timeout); then raise :class:`LearnerError` naming ``what``, or with
+        ``fail=False`` return False."""
+        limit = self.timeout if limit is None else limit
+        deadline = time.monotonic() + limit
         while not ready():
             left = deadline - time.monotonic()
             if left <= 0:
-                raise LearnerError(f"no {what} from the learner within {self.timeout:.0f}s")
+                if fail:
+                    raise LearnerError(f"no {what} from the learner within {limit:.0f}s")
+                return False
             self._receive(int(min(left, 1.0) * 1000) + 1)
+        return True
 
     def _drain(self) -> None:
         while self._receive(0):
@@ -159,16 +167,13 @@ class LearnerLink:
         stream in order once it runs, and the tracker never waits on it.
         """
         self._send(self.hello)
-        wait = self.timeout if self.mode == "deterministic" else min(self.timeout,
-                                                                      HANDSHAKE_WAIT)
-        deadline = time.monotonic() + wait
-        while self.welcome is None and not self.stats.errors and time.monotonic() < deadline:
-            self._receive(100)
+        deterministic = self.mode == "deterministic"
+        wait = self.timeout if deterministic else min(self.timeout, HANDSHAKE_WAIT)
+        answered = self._wait(lambda: self.welcome is not None or bool(self.stats.errors),
+                              "welcome", limit=wait, fail=deterministic)
         if self.stats.errors:
             raise LearnerError(f"the learner refused the handshake: {self.stats.errors[-1]}")
-        if self.welcome is None:
-            if self.mode == "deterministic":
-                raise LearnerError(f"no welcome from the learner within {self.timeout:.0f}s")
+        if not answered:
             print(f"[tracker] no welcome from the learner within {wait:.0f}s; going on "
                   "without it (async)", file=sys.stderr, flush=True)
         return self.welcome
@@ -230,9 +235,8 @@ class LearnerLink:
         if self.mode == "deterministic":
             self._wait(lambda: self._done is not None, "seq_done")
         else:
-            deadline = time.monotonic() + (2.0 if wait is None else wait)
-            while self._done is None and time.monotonic() < deadline:
-                self._receive(100)
+            self._wait(lambda: self._done is not None, "seq_done",
+                       limit=2.0 if wait is None else wait, fail=False)
         done, self.seq = self._done, None
         return done
 
