@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 
 # The main job: DELTA with online learning on a sequence the project generates itself.
 demo: setup
-	$(PY) -m shared.synth $(DEMO)/data --frames 120 --objects 6 --seed 0
+	$(PY) -m tools.synth $(DEMO)/data --frames 120 --objects 6 --seed 0
 	$(PY) launch.py --seq $(DEMO)/data/SYNTH-01 --out $(DEMO)
 	@echo "results: $(DEMO)/SYNTH-01.txt, metrics: $(DEMO)/SYNTH-01.metrics.json"
 

@@ -38,7 +38,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="record every message crossing the wire, both directions, to FILE")
     p.add_argument("--replay", metavar="FILE",
                    help="instead of running, replay a recording against a fresh learner and a "
-                        "fresh tracker; exit 0 only on an exact match (see shared/replay.py)")
+                        "fresh tracker; exit 0 only on an exact match (see tools/replay.py)")
     args = p.parse_args(argv)
     if not args.seq and not args.replay:
         p.error("--seq is required (or --replay FILE)")
@@ -58,10 +58,10 @@ def _common(args: argparse.Namespace) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.replay:
-        from shared.replay import main as replay
+        from tools.replay import main as replay
         return replay([args.replay, *(["--seq", *args.seq] if args.seq else [])])
-    from shared.motio import MotFormatError, find_sequences
     from shared.weights import WeightsError, load_pretrained
+    from tracker_proc.motio import MotFormatError, find_sequences
 
     try:
         find_sequences(args.seq)  # fail on a bad path before any process starts

@@ -159,7 +159,7 @@ def main() -> int:
         data = bytearray(rec.read_bytes())
         data[len(data) // 2] ^= 0xFF  # one flipped bit pattern in the middle of the file
         bad.write_bytes(bytes(data))
-        proc = subprocess.run([sys.executable, "-m", "shared.replay", str(bad)], env=env(),
+        proc = subprocess.run([sys.executable, "-m", "tools.replay", str(bad)], env=env(),
                               capture_output=True, text=True)
         print(f"corrupted recording: exit {proc.returncode}: {proc.stderr.strip()[-400:]}")
         if proc.returncode == 0:

@@ -1,4 +1,4 @@
-"""Cross-check ``shared.metrics`` against TrackEval (MotChallenge2DBox, BENCHMARK='MOT15').
+"""Cross-check ``tracker_proc.metrics`` against TrackEval (MotChallenge2DBox, BENCHMARK='MOT15').
 
 Lays the ground truth and each result file out the way TrackEval wants them in a temporary
 folder::
@@ -9,7 +9,7 @@ folder::
 
 runs TrackEval on them (in-process if ``trackeval`` imports, else through the interpreter
 given by ``--trackeval-python``, which keeps TrackEval and its opencv/pycocotools out of the
-project's environment), runs :func:`shared.metrics.evaluate_files` on the same files, and
+project's environment), runs :func:`tracker_proc.metrics.evaluate_files` on the same files, and
 prints both with their differences.
 
 Exit status 1 when any percentage (MOTA, MOTP, IDF1, HOTA, ...) differs by 0.005 or more, or
@@ -43,8 +43,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared.metrics import evaluate_files
-from shared.motio import read_mot_file, write_results
+from tracker_proc.metrics import evaluate_files
+from tracker_proc.motio import read_mot_file, write_results
 
 TOL = 0.005
 KEY_METRICS = ("HOTA", "MOTA", "MOTP", "IDF1")
@@ -127,7 +127,7 @@ def greedy_link(det: np.ndarray, iou_min: float = 0.3, max_gap: int = 3,
     list of tuple
         ``(frame, id, x, y, w, h)`` rows.
     """
-    from shared.metrics import box_iou
+    from tracker_proc.metrics import box_iou
 
     det = det[det[:, 6] >= min_score]
     rows: list[tuple[int, int, float, float, float, float]] = []

@@ -1,2 +1,3 @@
-"""Code both DELTA processes use: wire protocol, descriptor models, patches, MOTChallenge I/O,
-metrics and configuration. Nothing in here imports ``tracker_proc`` or ``learner_proc``."""
+"""Code both DELTA processes import: the wire protocol, weight digests, descriptor models and
+their pretrained weights, the method's configuration and process-wide torch settings. Nothing in
+here imports ``tracker_proc``, ``learner_proc`` or ``tools``."""

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from shared.digest import state_digest
-from shared.patches import crop_patches
-from shared.synth import make_sequence
+from tools.synth import make_sequence
+from tracker_proc.patches import crop_patches
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "external_tracker.py"

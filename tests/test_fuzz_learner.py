@@ -38,10 +38,10 @@ from learner_proc.server import MAX_STREAMS, LearnerServer
 from shared import protocol as P
 from shared.digest import state_digest
 from shared.models import arch_spec
-from shared.motio import load_sequence
-from shared.patches import crop_patches
-from shared.synth import make_sequence
 from shared.weights import load_pretrained
+from tools.synth import make_sequence
+from tracker_proc.motio import load_sequence
+from tracker_proc.patches import crop_patches
 
 ARCH = "alexnet3"
 SPEC = arch_spec(ARCH)

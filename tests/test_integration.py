@@ -20,10 +20,10 @@ from pathlib import Path
 import pytest
 
 from shared.digest import state_digest
-from shared.recording import read_recording
-from shared.replay import message_type
-from shared.synth import make_sequence
 from shared.weights import load_pretrained
+from tools.replay import message_type
+from tools.synth import make_sequence
+from tracker_proc.recording import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "golden" / "synth_run.json"
@@ -127,7 +127,7 @@ def _corrupt_first_weights(src: Path, dst: Path) -> int:
 def test_corrupted_recording_reports_first_divergence(recorded_run, tmp_path):
     bad = tmp_path / "bad.rec"
     index = _corrupt_first_weights(recorded_run / "run.rec", bad)
-    proc = subprocess.run([sys.executable, "-m", "shared.replay", str(bad), "--side", "learner"],
+    proc = subprocess.run([sys.executable, "-m", "tools.replay", str(bad), "--side", "learner"],
                           env=env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1
     assert f"first divergence at record {index} (l2t" in proc.stderr

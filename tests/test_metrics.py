@@ -1,4 +1,4 @@
-"""Hand-derived cases for ``shared.metrics`` (TrackEval MOT15 semantics).
+"""Hand-derived cases for ``tracker_proc.metrics`` (TrackEval MOT15 semantics).
 
 Every expected number below is worked out in the comment next to it; none comes from running
 TrackEval (benchmarks/check_metrics_vs_trackeval.py does that comparison).
@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from shared.metrics import box_iou, evaluate, evaluate_files
+from tracker_proc.metrics import box_iou, evaluate, evaluate_files
 
 A = (0.0, 0.0, 10.0, 10.0)  # a gt box
 FAR = (100.0, 100.0, 10.0, 10.0)  # overlaps nothing near A or B

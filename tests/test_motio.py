@@ -1,9 +1,15 @@
 import numpy as np
 import pytest
 
-from shared.motio import MotFormatError, find_sequences, load_sequence, read_mot_file, write_results
-from shared.patches import box_pixels, crop_patches
-from shared.synth import make_sequence
+from tools.synth import make_sequence
+from tracker_proc.motio import (
+    MotFormatError,
+    find_sequences,
+    load_sequence,
+    read_mot_file,
+    write_results,
+)
+from tracker_proc.patches import box_pixels, crop_patches
 
 
 def test_read_mot_file_pads_and_parses(tmp_path):

@@ -35,9 +35,9 @@ import zmq
 from shared import protocol as P
 from shared.digest import state_digest
 from shared.models import arch_spec
-from shared.recording import read_recording
-from shared.synth import make_sequence
 from shared.weights import load_pretrained
+from tools.synth import make_sequence
+from tracker_proc.recording import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = arch_spec("alexnet3")

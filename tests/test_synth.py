@@ -1,4 +1,4 @@
-"""Tests of the synthetic sequence generator in :mod:`shared.synth`."""
+"""Tests of the synthetic sequence generator in :mod:`tools.synth`."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.motio import load_sequence, read_mot_file
-from shared.synth import main, make_sequence
+from tools.synth import main, make_sequence
+from tracker_proc.motio import load_sequence, read_mot_file
 
 W, H, T = 480, 320, 60
 

@@ -79,10 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     device = configure_torch(args.device, args.threads, args.seed)
     from shared import protocol as P
     from shared.models import arch_spec
-    from shared.motio import MotFormatError, find_sequences, load_sequence
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.link import LearnerError, LearnerLink
+    from tracker_proc.motio import MotFormatError, find_sequences, load_sequence
     from tracker_proc.run import track_sequence
 
     def log(msg: str) -> None:
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     link = recorder = None
     if args.endpoint:
         if args.record:
-            from shared.recording import Recorder
+            from tracker_proc.recording import Recorder
             recorder = Recorder(args.record, side="tracker", stream=args.stream,
                                 meta=json.loads(args.record_meta))
         link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,

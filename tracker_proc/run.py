@@ -11,12 +11,12 @@ import numpy as np
 from tqdm import tqdm
 
 from shared.config import TrackerConfig
-from shared.metrics import evaluate
 from shared.models import arch_spec
-from shared.motio import Sequence, read_mot_file, write_results
-from shared.patches import crop_patches
 from tracker_proc.describer import HotSwapDescriber
 from tracker_proc.link import LearnerLink
+from tracker_proc.metrics import evaluate
+from tracker_proc.motio import Sequence, read_mot_file, write_results
+from tracker_proc.patches import crop_patches
 from tracker_proc.tracker import Tracker
 
 

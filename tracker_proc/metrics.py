@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from shared.motio import read_mot_file
+from tracker_proc.motio import read_mot_file
 
 __all__ = ["evaluate", "evaluate_files"]
 
@@ -315,7 +315,7 @@ def evaluate(gt: np.ndarray, res: np.ndarray) -> dict[str, float]:
     ----------
     gt : np.ndarray
         ``(N, 10)`` ground-truth rows ``frame, id, x, y, w, h, flag, ...`` as returned by
-        :func:`shared.motio.read_mot_file`; rows with ``flag`` 0 are ignored.
+        :func:`tracker_proc.motio.read_mot_file`; rows with ``flag`` 0 are ignored.
     res : np.ndarray
         ``(M, 10)`` tracker rows ``frame, id, x, y, w, h, conf, ...``. Either array may be
         empty.

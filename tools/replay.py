@@ -1,4 +1,4 @@
-"""Deterministic replay of a recording (see :mod:`shared.recording`).
+"""Deterministic replay of a recording (see :mod:`tracker_proc.recording`).
 
 ``learner`` side: a fresh learner process is driven with the recorded tracker-to-learner
 messages, one at a time, and every message it answers with must be byte-identical to the
@@ -11,7 +11,7 @@ recording of a deterministic-mode run (in async mode the tracker's behaviour dep
 
 Exit status 0 only on an exact match; otherwise a report of the first divergence::
 
-    python -m shared.replay RUN.rec [--side learner|tracker|both] [--seq DIR ...]
+    python -m tools.replay RUN.rec [--side learner|tracker|both] [--seq DIR ...]
 
 The replay starts the processes as subprocesses and imports neither of their packages.
 """
@@ -29,7 +29,7 @@ from pathlib import Path
 import msgpack
 import zmq
 
-from shared.recording import Record, RecordingError, fingerprint, read_recording
+from tracker_proc.recording import Record, RecordingError, fingerprint, read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 # Replies that close the answer to one request; weights pushed before an ack do not.
@@ -224,7 +224,7 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m shared.replay",
+    p = argparse.ArgumentParser(prog="python -m tools.replay",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("recording")
     p.add_argument("--side", default="both", choices=["learner", "tracker", "both"])

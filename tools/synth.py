@@ -7,7 +7,7 @@ smooth random walks, bounce off the borders, cross each other (drawn in depth or
 keeps both), and may walk in late or walk out early. Detections are the ground-truth boxes with
 jitter, misses and false positives.
 
-The folder written follows :mod:`shared.motio`::
+The folder written follows :mod:`tracker_proc.motio`::
 
     NAME/img1/000001.jpg ...      JPEG, quality 95
     NAME/det/det.txt              frame,-1,x,y,w,h,score,-1,-1,-1
@@ -19,7 +19,7 @@ function of the arguments: the same call gives byte-identical files.
 
 Usage::
 
-    python -m shared.synth OUT_DIR [--frames N] [--objects K] [--seed S]
+    python -m tools.synth OUT_DIR [--frames N] [--objects K] [--seed S]
 """
 
 from __future__ import annotations
@@ -387,7 +387,7 @@ def make_sequence(
     Returns
     -------
     Path
-        The sequence folder, loadable with :func:`shared.motio.load_sequence`.
+        The sequence folder, loadable with :func:`tracker_proc.motio.load_sequence`.
 
     Raises
     ------
@@ -457,7 +457,7 @@ def make_sequence(
 
 def main(argv: list[str] | None = None) -> int:
     """CLI: write one synthetic sequence and print its folder."""
-    p = argparse.ArgumentParser(prog="python -m shared.synth", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m tools.synth", description=__doc__.splitlines()[0])
     p.add_argument("out_dir", metavar="OUT_DIR", help="parent folder of the sequence")
     p.add_argument("--name", default="SYNTH-01", help="sequence name (default: %(default)s)")
     p.add_argument("--frames", type=int, default=60, help="number of frames (default: %(default)s)")

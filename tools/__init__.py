@@ -1,0 +1,1 @@
+"""Tools around the two processes: synthetic sequences and the replay of recordings."""
