@@ -279,9 +279,14 @@ def _show(value: Any) -> str:
     return _REPR.repr(value)
 
 
-def _buf(part: Part) -> memoryview:
-    """A read-only view of a part without copying (zmq.Frame, bytes or memoryview)."""
+def part_view(part: Part) -> memoryview:
+    """A byte view of a part without copying (zmq.Frame, bytes, memoryview or numpy array)."""
     return memoryview(getattr(part, "buffer", part)).cast("B")
+
+
+def part_bytes(part: Part) -> bytes:
+    """A part's bytes, copied: for keeping a message after its frame is released."""
+    return bytes(part_view(part))
 
 
 def _get(h: Mapping[str, Any], key: str, kind: type | tuple[type, ...], *, default: Any = ...,
@@ -321,7 +326,7 @@ def _patches(h: Mapping[str, Any], parts: Sequence[Part]) -> np.ndarray:
     if len(parts) != 1:
         raise ProtocolError(
             f"{h['type']}: expected 1 patch buffer after the header, got {len(parts)}")
-    buf = _buf(parts[0])
+    buf = part_view(parts[0])
     expected = count * side * side * 3
     if buf.nbytes != expected:
         raise ProtocolError(
@@ -368,7 +373,7 @@ def _weights(h: Mapping[str, Any], parts: Sequence[Part]) -> Weights:
                                      for d in shape):
             raise ProtocolError(f"weights: tensor '{name}' has a bad shape {_show(shape)}")
         nbytes = math.prod(shape) * np.dtype(dtype).itemsize  # exact ints: no int64 wrap-around
-        buf = _buf(part)
+        buf = part_view(part)
         if nbytes > MAX_TENSOR_BYTES or buf.nbytes != nbytes:
             raise ProtocolError(f"weights: tensor '{name}' has {buf.nbytes} bytes, shape {shape} "
                                 f"of {dtype} needs {nbytes}")
@@ -394,7 +399,7 @@ def decode(parts: Sequence[Part]) -> Message:
     """
     if not parts:
         raise ProtocolError("empty message")
-    raw = _buf(parts[0])
+    raw = part_view(parts[0])
     if raw.nbytes > MAX_HEADER_BYTES:
         raise ProtocolError(f"header is {raw.nbytes} bytes, limit {MAX_HEADER_BYTES}")
     try:
@@ -454,9 +459,9 @@ def decode(parts: Sequence[Part]) -> Message:
                         patches=_patches(h, rest))
     if kind == "descriptors":
         count, dim = _nonneg(h, "count", upper=MAX_PATCHES), _nonneg(h, "dim", upper=1 << 20)
-        if len(rest) != 1 or _buf(rest[0]).nbytes != count * dim * 4:
+        if len(rest) != 1 or part_view(rest[0]).nbytes != count * dim * 4:
             raise ProtocolError(f"descriptors: expected one buffer of {count}x{dim} float32")
-        d = np.frombuffer(_buf(rest[0]), dtype="<f4").reshape(count, dim)
+        d = np.frombuffer(part_view(rest[0]), dtype="<f4").reshape(count, dim)
         return Descriptors(stream=_name(h, "stream"), request=_nonneg(h, "request"),
                            model_version=_nonneg(h, "model_version"), descriptors=d)
     if kind == "bye":

@@ -29,6 +29,7 @@ from pathlib import Path
 import msgpack
 import zmq
 
+from shared.protocol import part_bytes
 from tracker_proc.recording import Record, RecordingError, fingerprint, read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -92,7 +93,7 @@ def _differs(what: str, rec: Record, got: list | None) -> Divergence:
     if got is None:
         return Divergence(f"first divergence at {_where(rec)}: {what} sent nothing "
                           f"(recorded {_header(rec.parts)})")
-    got_b = [bytes(memoryview(getattr(p, "buffer", p)).cast("B")) for p in got]
+    got_b = [part_bytes(p) for p in got]
     want, have = _header(rec.parts), _header(got_b)
     diff = {k: (want.get(k), have.get(k)) for k in sorted(set(want) | set(have))
             if want.get(k) != have.get(k)}

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import msgpack
 
+from shared.protocol import part_bytes, part_view
+
 FORMAT = "delta-recording"
 FORMAT_VERSION = 1
 
@@ -51,7 +53,7 @@ def fingerprint(parts: list) -> str:
     messages are byte-identical. Takes bytes, memoryviews or zmq.Frames."""
     h = hashlib.sha256()
     for part in parts:
-        view = memoryview(getattr(part, "buffer", part)).cast("B")
+        view = part_view(part)
         h.update(view.nbytes.to_bytes(8, "little"))
         h.update(view)
     return h.hexdigest()
@@ -74,7 +76,7 @@ class Recorder:
     def write(self, direction: str, parts: list, seq: str, frame: int,
               model_version: int) -> None:
         """Record one message; ``direction`` is "out" (tracker sent) or "in" (it received)."""
-        raw = [bytes(memoryview(getattr(p, "buffer", p)).cast("B")) for p in parts]
+        raw = [part_bytes(p) for p in parts]
         self._fh.write(self._packer.pack({
             "i": self._n, "dir": "t2l" if direction == "out" else "l2t", "seq": seq,
             "frame": frame, "model_version": model_version, "parts": raw}))
