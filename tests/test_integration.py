@@ -1,8 +1,9 @@
 """Both real processes on generated sequences: learning, hot swaps, determinism, record/replay.
 
-The golden file ``tests/golden/synth_run.json`` pins the fingerprint of every message of one
-recorded run. To refresh it on purpose (after an intended change to the wire format or to the
-learning arithmetic)::
+The golden file ``tests/golden/synth_run.json`` pins a summary of every message of one recorded
+run (:mod:`tools.golden`): exact on any CPU where nothing is float, to a tolerance where
+something is, byte for byte on the float platform it records. To refresh it on purpose (after an
+intended change to the wire format or to the learning arithmetic)::
 
     DELTA_REFRESH_GOLDEN=1 .venv/bin/python -m pytest tests/test_integration.py
 """
@@ -21,6 +22,7 @@ import pytest
 
 from shared.digest import state_digest
 from shared.weights import load_pretrained
+from tools.golden import compare, summarize
 from tools.replay import message_type
 from tools.synth import make_sequence
 from tracker_proc.recording import read_recording
@@ -134,32 +136,59 @@ def test_corrupted_recording_reports_first_divergence(recorded_run, tmp_path):
     assert "digest: recorded '000000" in proc.stderr
 
 
-def fingerprints(rec: Path) -> dict:
-    _, records = read_recording(rec)
+def summaries(rec: Path) -> tuple[dict, dict]:
+    """The recording's float platform and the golden summary of its every message."""
+    header, records = read_recording(rec)
+    reference = load_pretrained("alexnet3")
     out: dict[str, list] = {"t2l": [], "l2t": [], "result": []}
     for r in records:
-        # The position of a learner message is the tracker frame it arrived during: timing,
-        # not content. Only its order among the learner's messages is deterministic.
-        frame = None if r.direction == "l2t" else r.frame
-        out[r.direction].append([message_type(r.parts) if r.direction != "result" else "result",
-                                 r.seq, frame, r.fingerprint()])
-    return out
+        out[r.direction].append(summarize(r, reference))
+    return header["meta"]["platform"], out
+
+
+def golden_json(golden: dict) -> str:
+    """One message a line, so that a refreshed golden file diffs readably."""
+    lines = ["{", f' "sequence": {json.dumps(golden["sequence"])},',
+             f' "platform": {json.dumps(golden["platform"])},', ' "messages": {']
+    for i, (direction, msgs) in enumerate(golden["messages"].items()):
+        lines.append(f'  "{direction}": [')
+        lines += [f"   {json.dumps(m)}," for m in msgs]
+        lines[-1] = lines[-1].rstrip(",")
+        lines.append("  ]" + ("," if i < len(golden["messages"]) - 1 else ""))
+    return "\n".join([*lines, " }", "}", ""])
 
 
 def test_golden_recording_matches(recorded_run):
-    got = {"sequence": SEQ_ARGS, "messages": fingerprints(recorded_run / "run.rec")}
+    """Holds on any CPU: headers and every non-float byte exactly, weights and losses to the
+    tolerances of :mod:`tools.golden`, whole messages byte for byte where the golden file was
+    made on this float platform."""
+    platform, messages = summaries(recorded_run / "run.rec")
+    got = {"sequence": SEQ_ARGS, "platform": platform, "messages": messages}
     if os.environ.get("DELTA_REFRESH_GOLDEN") or not GOLDEN.exists():
         GOLDEN.parent.mkdir(exist_ok=True)
-        GOLDEN.write_text(json.dumps(got, indent=1) + "\n")
+        GOLDEN.write_text(golden_json(got))
         if not os.environ.get("DELTA_REFRESH_GOLDEN"):
             pytest.fail(f"{GOLDEN} did not exist and was written; commit it")
     want = json.loads(GOLDEN.read_text())
     assert want["sequence"] == got["sequence"]
-    for direction in ("t2l", "l2t", "result"):
-        w, g = want["messages"][direction], got["messages"][direction]
-        for i, (a, b) in enumerate(zip(w, g, strict=False)):
-            assert a == b, f"{direction} message {i} differs from the golden run: {a} vs {b}"
-        assert len(w) == len(g), f"{direction}: {len(g)} messages, golden has {len(w)}"
+    problems = compare(want["messages"], got["messages"],
+                       bit_exact=want["platform"] == got["platform"])
+    assert not problems, "\n".join(problems)
+
+
+def test_golden_comparison_fails_on_a_learning_change(recorded_run):
+    """The tolerances let other CPUs' float kernels through, not a change to the learning: the
+    same run with its weight updates scaled by 2% fails."""
+    _, messages = summaries(recorded_run / "run.rec")
+    assert compare(messages, messages, bit_exact=True) == []
+    changed = json.loads(json.dumps(messages))
+    for m in changed["l2t"]:
+        for f in m.get("floats", {}).values():
+            if isinstance(f, dict):
+                f["norm"] *= 1.02
+                f["sketch"] = [1.02 * x for x in f["sketch"]]
+    problems = compare(messages, changed, bit_exact=False)
+    assert problems and "tolerance" in problems[0]
 
 
 def test_no_learning_and_bad_inputs(seq_dir, tmp_path):

@@ -30,7 +30,13 @@ import msgpack
 import zmq
 
 from shared.protocol import part_bytes
-from tracker_proc.recording import Record, RecordingError, fingerprint, read_recording
+from tracker_proc.recording import (
+    Record,
+    RecordingError,
+    fingerprint,
+    read_header,
+    read_recording,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 # Replies that close the answer to one request; weights pushed before an ack do not.
@@ -224,6 +230,29 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
     return checked
 
 
+def platform_note(header: dict) -> str | None:
+    """Why an exact replay is not to be expected here, or None when it is.
+
+    A recording replays bit for bit only on the float platform that made it: other float
+    kernels move weights, losses and descriptors in their last bits (docs/PROTOCOL.md §12).
+    """
+    recorded = header.get("meta", {}).get("platform")
+    if not isinstance(recorded, dict):
+        return "the recording does not name the float platform that made it"
+    import torch
+
+    from shared.runtime import float_platform
+
+    on_gpu = recorded.get("device", "cpu") != "cpu" and torch.cuda.is_available()
+    here = float_platform("cuda" if on_gpu else "cpu")
+    diff = [f"{k} {recorded.get(k)!r}, here {here.get(k)!r}" for k in sorted(here)
+            if recorded.get(k) != here.get(k)]
+    if not diff:
+        return None
+    return ("recorded on another float platform (" + "; ".join(diff) + "): float payloads "
+            "are not expected to replay bit for bit")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.replay",
                                 description=__doc__.split("\n\n")[0])
@@ -233,13 +262,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=600.0,
                    help="seconds to wait for any one message")
     args = p.parse_args(argv)
+    note = None
     try:
+        note = platform_note(read_header(args.recording))
+        if note:
+            print(f"replay: note: {note}", file=sys.stderr)
         if args.side in ("learner", "both"):
             replay_learner(args.recording, args.timeout)
         if args.side in ("tracker", "both"):
             replay_tracker(args.recording, args.seq, args.timeout)
     except (Divergence, RecordingError) as exc:
-        print(f"replay FAILED: {exc}", file=sys.stderr)
+        print(f"replay FAILED: {exc}" + (f" ({note})" if note else ""), file=sys.stderr)
         return 1
     print("replay OK: exact match")
     return 0

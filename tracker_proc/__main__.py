@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from shared.config import TrackerConfig
-from shared.runtime import configure_torch
+from shared.runtime import configure_torch, float_platform
 
 
 def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> None:
@@ -100,8 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.endpoint:
         if args.record:
             from tracker_proc.recording import Recorder
+            # The platform says where the recording replays bit for bit (docs/PROTOCOL.md §12).
             recorder = Recorder(args.record, side="tracker", stream=args.stream,
-                                meta=json.loads(args.record_meta))
+                                meta={**json.loads(args.record_meta),
+                                      "platform": float_platform(device)})
         link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,
                                                   patch_size=spec.patch_size, norm=spec.norm),
                            mode=args.mode, lag=args.lag, timeout=args.learner_timeout,

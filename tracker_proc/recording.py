@@ -95,10 +95,8 @@ class Recorder:
         self._fh.close()
 
 
-def read_recording(path: str | os.PathLike) -> tuple[dict, Iterator[Record]]:
-    """The header and an iterator over the records; raises :class:`RecordingError`."""
-    fh = open(path, "rb")  # noqa: SIM115 - closed by the iterator when it is exhausted
-    unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=1 << 30)
+def _header(path: str | os.PathLike, fh, unpacker: msgpack.Unpacker) -> dict:
+    """The header, checked; closes ``fh`` and raises :class:`RecordingError` if it is wrong."""
     try:
         header = next(unpacker)
     except (StopIteration, ValueError, msgpack.UnpackException) as exc:
@@ -111,6 +109,20 @@ def read_recording(path: str | os.PathLike) -> tuple[dict, Iterator[Record]]:
         fh.close()
         raise RecordingError(f"{path}: recording format {header.get('version')!r}, "
                              f"this version reads {FORMAT_VERSION}")
+    return header
+
+
+def read_header(path: str | os.PathLike) -> dict:
+    """The header of a recording alone; raises :class:`RecordingError`."""
+    with open(path, "rb") as fh:
+        return _header(path, fh, msgpack.Unpacker(fh, raw=False, max_buffer_size=1 << 30))
+
+
+def read_recording(path: str | os.PathLike) -> tuple[dict, Iterator[Record]]:
+    """The header and an iterator over the records; raises :class:`RecordingError`."""
+    fh = open(path, "rb")  # noqa: SIM115 - closed by the iterator when it is exhausted
+    unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=1 << 30)
+    header = _header(path, fh, unpacker)
 
     def records() -> Iterator[Record]:
         with fh:
