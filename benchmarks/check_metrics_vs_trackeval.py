@@ -127,7 +127,7 @@ def greedy_link(det: np.ndarray, iou_min: float = 0.3, max_gap: int = 3,
     list of tuple
         ``(frame, id, x, y, w, h)`` rows.
     """
-    from tracker_proc.metrics import box_iou
+    from tracker_proc.boxes import box_iou
 
     det = det[det[:, 6] >= min_score]
     rows: list[tuple[int, int, float, float, float, float]] = []

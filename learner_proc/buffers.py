@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.distance import cosine_distance_np
+
 
 @dataclass
 class Buffer:
@@ -62,8 +64,7 @@ def update_buffers(buffers: list[Buffer], descriptors: np.ndarray, patches: np.n
     newest : for each returned buffer, the index of the detection it now ends with
     """
     if buffers and len(descriptors):
-        old = np.stack([b.descriptor for b in buffers]).astype(np.float64)
-        dist = 1.0 - old @ descriptors.astype(np.float64).T
+        dist = cosine_distance_np(np.stack([b.descriptor for b in buffers]), descriptors)
         pairs = mutual_nearest_neighbours(dist)
     else:
         pairs = []

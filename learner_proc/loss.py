@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import torch
 
-
-def cosine_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Row-wise ``1 - cos(a_i, b_i)`` for unit-norm rows."""
-    return 1.0 - (a * b).sum(dim=1)
+from shared.distance import paired_cosine_distance_torch
 
 
 def cosine_triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor,
@@ -16,6 +13,6 @@ def cosine_triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: 
 
     All inputs are ``(B, D)`` L2-normalised descriptors.
     """
-    d_ap = cosine_distance(anchor, positive)
-    d_an = cosine_distance(anchor, negative)
+    d_ap = paired_cosine_distance_torch(anchor, positive)
+    d_an = paired_cosine_distance_torch(anchor, negative)
     return torch.clamp(d_ap + margin - d_an, min=0.0).mean()

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from learner_proc.buffers import Buffer
+from shared.distance import cosine_distance_np
 
 
 @dataclass(frozen=True)
@@ -50,8 +51,7 @@ def mine_triplets(buffers: list[Buffer], newest: list[int], descriptors: np.ndar
             neg = others[int(rng.integers(len(others)))]
         else:
             if dist is None:
-                d64 = descriptors.astype(np.float64)
-                dist = 1.0 - d64 @ d64.T
+                dist = cosine_distance_np(descriptors)
             neg = others[int(np.argmin(dist[pos, others]))]
         anchor = buf.patches[-2] if easy_positives else buf.patches[0]
         triplets.append(Triplet(anchor, patches[pos], patches[neg]))

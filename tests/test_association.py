@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from shared.config import TrackerConfig
-from tracker_proc.association import cosine_distance, min_cost_matching
+from shared.distance import cosine_distance_np
+from tracker_proc.association import min_cost_matching
 from tracker_proc.tracker import Tracker
 
 
@@ -14,9 +15,32 @@ def unit(*rows):
 def test_cosine_distance_values():
     a = unit([1, 0], [0, 1])
     b = unit([1, 0], [-1, 0], [1, 1])
-    d = cosine_distance(a, b)
+    d = cosine_distance_np(a, b, normalize=True)
     np.testing.assert_allclose(d, [[0, 2, 1 - np.sqrt(0.5)], [1, 1, 1 - np.sqrt(0.5)]], atol=1e-6)
-    assert cosine_distance(a, np.zeros((0, 2))).shape == (2, 0)
+    assert cosine_distance_np(a, np.zeros((0, 2)), normalize=True).shape == (2, 0)
+
+
+def test_cosine_distance_normalizes_and_clips_only_when_asked():
+    a = np.array([[3.0, 0.0], [0.0, 0.0]])  # not unit, and a zero row
+    b = np.array([[2.0, 0.0], [0.0, -1.0]])
+    np.testing.assert_array_equal(cosine_distance_np(a, b, normalize=True), [[0, 1], [1, 1]])
+    np.testing.assert_array_equal(cosine_distance_np(a, b), [[-5, 1], [1, 1]])  # 1 - a @ b.T
+    assert cosine_distance_np(a, b).dtype == np.float64
+
+
+def test_cosine_distance_rounds_like_the_plain_products():
+    # The learner's nearest-neighbour choices were made on these exact float64 products; a
+    # matrix against itself (b=None) is the symmetric product, which BLAS rounds its own way.
+    rng = np.random.default_rng(0)
+    d = rng.standard_normal((30, 64)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    e = d[:7] + np.float32(0.01)
+    d64, e64 = d.astype(np.float64), e.astype(np.float64)
+    np.testing.assert_array_equal(cosine_distance_np(d), 1.0 - d64 @ d64.T)
+    np.testing.assert_array_equal(cosine_distance_np(e, d), 1.0 - e64 @ d64.T)
+    na, nb = np.linalg.norm(e64, axis=1, keepdims=True), np.linalg.norm(d64, axis=1, keepdims=True)
+    np.testing.assert_array_equal(cosine_distance_np(e, d, normalize=True),
+                                  np.clip(1.0 - (e64 / na) @ (d64 / nb).T, 0.0, 2.0))
 
 
 def test_hungarian_is_global_not_greedy():

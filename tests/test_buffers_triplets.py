@@ -5,6 +5,7 @@ import torch
 from learner_proc.buffers import Buffer, mutual_nearest_neighbours, update_buffers
 from learner_proc.loss import cosine_triplet_loss
 from learner_proc.triplets import mine_triplets
+from shared.distance import cosine_distance_np, paired_cosine_distance_torch
 
 
 def unit(rows):
@@ -128,6 +129,15 @@ def test_cosine_triplet_loss():
     # Mean over the batch: one active (0.3 + 0 - 0) and one inactive.
     loss = cosine_triplet_loss(torch.cat([a, a]), torch.cat([p, p]), torch.cat([a, n_far]))
     assert loss.item() == pytest.approx(0.15)
+
+
+def test_paired_cosine_distance_is_row_by_row_and_agrees_with_numpy():
+    a = unit([[1, 0], [1, 1], [0, 1]])
+    b = unit([[1, 0], [-1, -1], [1, 0]])
+    paired = paired_cosine_distance_torch(torch.from_numpy(a), torch.from_numpy(b))
+    assert paired.shape == (3,)
+    np.testing.assert_allclose(paired.numpy(), [0, 2, 1], atol=1e-6)
+    np.testing.assert_allclose(paired.numpy(), np.diag(cosine_distance_np(a, b)), atol=1e-6)
 
 
 def test_loss_gradient_pulls_positive_pushes_negative():

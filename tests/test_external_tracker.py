@@ -17,6 +17,7 @@ import pytest
 
 from shared.digest import state_digest
 from tools.synth import make_sequence
+from tracker_proc.boxes import box_iou
 from tracker_proc.patches import crop_patches
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def test_example_imports_only_stdlib_zmq_msgpack_numpy_cv2():
     assert third_party <= ALLOWED_IMPORTS, third_party
 
 
-def test_doc_derived_digest_crop_and_hungarian_match_the_reference():
+def test_doc_derived_digest_crop_hungarian_and_iou_match_the_reference():
     from scipy.optimize import linear_sum_assignment
 
     ext = _load_example()
@@ -85,6 +86,17 @@ def test_doc_derived_digest_crop_and_hungarian_match_the_reference():
         assert len(pairs) == min(rows, cols)
         assert len({p[1] for p in pairs}) == len(pairs)
         assert sum(cost[i, j] for i, j in pairs) == pytest.approx(cost[r, c].sum())
+
+    # The example's IoU takes areas from w*h, the project's from the corners (TrackEval's
+    # rounding): equal up to rounding, zero-area boxes and disjoint pairs scoring 0 in both.
+    special = np.array([[0, 0, 10, 10], [10, 0, 10, 10], [5, 5, 0, 4], [0, 0, 0, 0],
+                        [2.5, 2.5, 5, 5]])  # a box, its neighbour, zero-area, empty, inside
+    for k in range(50):
+        a = np.round(rng.random((int(rng.integers(1, 6)), 4)) * [40, 40, 20, 20], k % 3)
+        b = np.concatenate([special, a, a + rng.normal(0, 1, a.shape) * [1, 1, 0, 0]])
+        np.testing.assert_allclose(ext.iou(a, b), box_iou(a, b), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(ext.iou(special, special), box_iou(special, special),
+                               rtol=1e-12, atol=0)
 
 
 def test_example_times_out_clearly_without_a_learner(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 import zmq
 
 from shared import protocol as P
-from tracker_proc.link import LearnerError, LearnerLink
+from tracker_proc.link import QUEUE_FRAMES, LearnerError, LearnerLink
 
 HELLO = P.Hello(stream="t", model="alexnet3", patch_size=4, norm="imagenet")
 
@@ -75,7 +75,7 @@ def test_deterministic_link_applies_the_acknowledged_version(tmp_path, push_v2):
         w = link.weights_due(frame)
         if w is not None:
             applied[frame] = w.version
-            link.model_version = w.version
+            link.applied(w.version)
     # v1 (seq_start) from frame 1; v2, finished while frame 2 was processed, at frame 2 + lag.
     assert applied == {1: 1, 4: 2}
     assert link.stats.malformed == 1  # dropped and counted, not fatal
@@ -84,6 +84,25 @@ def test_deterministic_link_applies_the_acknowledged_version(tmp_path, push_v2):
     link.close()
     fake.join(5)
     ctx.term()
+
+
+@pytest.mark.parametrize(("mode", "linger", "blocking"),
+                         [("deterministic", 2000, True), ("async", 500, False)])
+def test_link_settings_follow_the_mode_and_the_version_is_told(tmp_path, mode, linger, blocking):
+    ctx = zmq.Context()
+    link = LearnerLink(f"ipc://{tmp_path}/nobody.sock", HELLO, mode=mode, context=ctx)
+    assert link.policy.name == mode and link.policy.blocking_sends is blocking
+    assert link.sock.getsockopt(zmq.LINGER) == linger
+    assert link.sock.getsockopt(zmq.SNDHWM) == QUEUE_FRAMES
+    assert link.model_version == 0
+    link.applied(3)
+    assert link.model_version == 3
+    with pytest.raises(AttributeError):
+        link.model_version = 4  # only applied() changes it
+    link.sock.close(0)
+    ctx.term()
+    with pytest.raises(ValueError, match="deterministic or async"):
+        LearnerLink("ipc://unused", HELLO, mode="fast")
 
 
 def test_deterministic_link_times_out_naming_what_it_waited_for(tmp_path):

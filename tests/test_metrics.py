@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from tracker_proc.metrics import box_iou, evaluate, evaluate_files
+from tracker_proc.boxes import box_iou
+from tracker_proc.metrics import evaluate, evaluate_files
 
 A = (0.0, 0.0, 10.0, 10.0)  # a gt box
 FAR = (100.0, 100.0, 10.0, 10.0)  # overlaps nothing near A or B

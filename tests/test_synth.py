@@ -11,16 +11,10 @@ import numpy as np
 import pytest
 
 from tools.synth import main, make_sequence
+from tracker_proc.boxes import box_iou
 from tracker_proc.motio import load_sequence, read_mot_file
 
 W, H, T = 480, 320, 60
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
 
 
 def _hashes(root: Path) -> dict[str, str]:
@@ -113,7 +107,7 @@ def test_detections_track_visible_objects(gt: np.ndarray, det: np.ndarray) -> No
     matched = 0
     for f, _, *box in gt[:, :6]:
         cands = det[det[:, 0] == f, 2:6]
-        matched += any(_iou(np.asarray(box), c) > 0.7 for c in cands)
+        matched += bool((box_iou(box, cands) > 0.7).any())
     assert matched / len(gt) >= 0.85
 
 
@@ -123,7 +117,7 @@ def test_some_objects_cross(gt: np.ndarray) -> None:
         boxes = gt[gt[:, 0] == f, 2:6]
         for a in range(len(boxes)):
             for b in range(a + 1, len(boxes)):
-                best = max(best, _iou(boxes[a], boxes[b]))
+                best = max(best, float(box_iou(boxes[a], boxes[b])[0, 0]))
     assert best > 0.3
 
 
@@ -151,7 +145,7 @@ def test_objects_are_told_apart_by_colour(default_seq: Path, gt: np.ndarray) -> 
             if i != oid:
                 continue
             others = gt[(gt[:, 0] == f) & (gt[:, 1] != oid), 2:6]
-            if all(_iou(np.asarray(box), o) == 0 for o in others):
+            if (box_iou(box, others) == 0).all():
                 out.append(int(f))
         return out
 

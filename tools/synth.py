@@ -33,6 +33,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tracker_proc.boxes import box_iou
+
 FRAME_RATE = 30
 JPEG_QUALITY = 95
 # A figure is emitted (gt and detections) only while this much of its box is inside the image, so
@@ -297,14 +299,6 @@ def _render(
     return np.clip(frame, 0, 255).astype(np.uint8)
 
 
-def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return inter / union if union > 0 else 0.0
-
-
 def _detections(
     rng: np.random.Generator,
     gt: list[tuple[int, int, int, int]],
@@ -343,7 +337,7 @@ def _detections(
             h = float(np.clip(rng.uniform(min_h, max_h), 4, height))
             w = min(float(width), h / 2.5 * float(rng.uniform(0.8, 1.2)))
             box = (float(rng.uniform(0, width - w)), float(rng.uniform(0, height - h)), w, h)
-            if all(_iou(box, g) < 0.1 for g in gt):
+            if (box_iou(box, gt) < 0.1).all():
                 out.append((*box, float(rng.uniform(0.5, 0.8))))
                 break
     return out

@@ -1,24 +1,12 @@
-"""Appearance-only data association: cosine distance plus the Hungarian algorithm."""
+"""Data association: the Hungarian algorithm on a cost matrix, then gating.
+
+The tracker's cost is the cosine distance of descriptors, from :mod:`shared.distance`.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-
-
-def cosine_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise cosine distance ``1 - cos`` between the rows of ``a`` (M, D) and ``b`` (N, D).
-
-    Rows need not be normalised; zero rows are treated as orthogonal to everything.
-    """
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    if a.shape[0] == 0 or b.shape[0] == 0:
-        return np.zeros((a.shape[0], b.shape[0]))
-    na = np.linalg.norm(a, axis=1, keepdims=True)
-    nb = np.linalg.norm(b, axis=1, keepdims=True)
-    cos = (a / np.where(na > 0, na, 1.0)) @ (b / np.where(nb > 0, nb, 1.0)).T
-    return np.clip(1.0 - cos, 0.0, 2.0)
 
 
 def min_cost_matching(cost: np.ndarray, max_cost: float,

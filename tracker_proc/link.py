@@ -1,16 +1,21 @@
 """The tracker's end of the wire: one DEALER socket to the learner.
 
-Two policies decide when published weights are applied:
+Two policies decide when published weights are applied, each a small object the link defers to
+wherever the modes differ (:class:`DeterministicPolicy`, :class:`AsyncPolicy`):
 
 ``deterministic``
     Before frame ``f`` the tracker waits for the learner's acknowledgement of frame ``f - lag``
     and applies exactly the model version named there. The tracker may run ``lag`` frames ahead
     of the learner, both work concurrently, and yet the weights used at every frame are a pure
-    function of the inputs.
+    function of the inputs. So nothing is ever dropped (sends wait for room), the handshake,
+    the ``seq_start`` and ``seq_done`` answers are waited for up to the link's timeout, and a
+    message the learner refuses is fatal.
 ``async``
     The tracker never waits. Sends that would block (the learner's queue is full, or it is
     stopped) drop that frame's observation and count it; between frames the newest weights
-    received, if any, are applied.
+    received, if any, are applied (older ones are discarded on arrival). The welcome is waited
+    for at most ``HANDSHAKE_WAIT`` seconds and ``seq_done`` a couple of seconds, and a refusal
+    is counted in :class:`LinkStats` but does not stop the tracker.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import zmq
@@ -44,6 +50,95 @@ class LinkStats:
     errors: list[str] = field(default_factory=list)
 
 
+class _Wait(NamedTuple):
+    """How long to wait for an answer, and whether its absence is a :class:`LearnerError`."""
+
+    limit: float
+    required: bool
+
+
+class DeterministicPolicy:
+    """Wait for the learner wherever the results depend on it: weights follow the acks.
+
+    A policy holds no state. The link reads its settings and asks it how long to wait for each
+    answer (:class:`_Wait`, or None: not at all) and which weights are due; ``weights_due``
+    acts on the :class:`LearnerLink` it serves.
+    """
+
+    name = "deterministic"
+    linger_ms = 2000  # closing lets the final bye and anything queued leave
+    blocking_sends = True  # a full queue waits: a dropped observation would change the results
+    newest_weights_only = False  # weights_due looks up the version an ack names
+    errors_fatal = True  # a refused message means the run no longer follows its inputs
+
+    def handshake_wait(self, timeout: float) -> _Wait:
+        """The wait for the welcome, given the link's ``timeout``."""
+        return _Wait(timeout, required=True)
+
+    def seq_start_wait(self, timeout: float) -> _Wait | None:
+        """The wait for the acknowledgement of ``seq_start`` (frame 0)."""
+        return _Wait(timeout, required=True)
+
+    def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
+        """The wait for ``seq_done``; ``wait`` is the caller's limit, which only async uses."""
+        return _Wait(timeout, required=True)
+
+    def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
+        """Block until frame ``frame - lag`` (or the sequence start) is acknowledged; return the
+        weights of the version named there, or None when the tracker already uses it."""
+        target = max(frame - link.lag, 0)  # 0: the seq_start acknowledgement
+        link._wait(lambda: target in link._acks, f"acknowledgement of frame {target}")
+        link._drain()
+        version = link._acks[target]
+        for f in [f for f in link._acks if f < target]:
+            del link._acks[f]
+        for v in [v for v in link._weights if v < version]:
+            del link._weights[v]
+        if version != link.model_version and version not in link._weights:
+            # Weights precede the ack naming them on this pipe, so these were never pushed to
+            # us: we joined after they were published (another stream trained them), or they
+            # were dropped on a full queue. Catch up with the learner's current weights.
+            link.stats.fetched += 1
+            link._send(P.GetWeights(stream=link.hello.stream))
+            link._wait(lambda: any(v >= version for v in link._weights),
+                       f"weights of version {version} or later")
+            newest = max(link._weights)
+            return link._weights.pop(newest)
+        return link._weights.pop(version, None)
+
+
+class AsyncPolicy:
+    """Never wait on the learner: drop what does not fit, apply the newest weights received.
+
+    The same settings and methods as :class:`DeterministicPolicy`.
+    """
+
+    name = "async"
+    linger_ms = 500  # the final bye usually leaves, without hanging on a stopped learner
+    blocking_sends = False  # a full queue drops the message (counted) instead of waiting
+    newest_weights_only = True  # nobody waits for a given version: older weights are useless
+    errors_fatal = False  # counted in the stats; the tracker goes on
+
+    def handshake_wait(self, timeout: float) -> _Wait:
+        # Read at call time: HANDSHAKE_WAIT is a module setting (tests shorten it).
+        return _Wait(min(timeout, HANDSHAKE_WAIT), required=False)
+
+    def seq_start_wait(self, timeout: float) -> _Wait | None:
+        return None
+
+    def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
+        return _Wait(2.0 if wait is None else wait, required=False)
+
+    def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
+        """The newest weights received since the last call, or None."""
+        link._drain()  # _receive keeps only the newest weights (newest_weights_only)
+        return link._weights.pop(max(link._weights)) if link._weights else None
+
+
+Policy = DeterministicPolicy | AsyncPolicy
+POLICIES: dict[str, type[Policy]] = {"deterministic": DeterministicPolicy, "async": AsyncPolicy}
+
+
 class LearnerLink:
     """Connection of one tracker stream to a learner.
 
@@ -51,7 +146,7 @@ class LearnerLink:
     ----------
     endpoint : the learner's ROUTER endpoint
     hello : what this stream announces
-    mode : "deterministic" or "async"
+    mode : "deterministic" or "async": which policy (module docstring) the link follows
     lag : frames the tracker may run ahead in deterministic mode
     timeout : seconds to wait for the learner before giving up (deterministic waits, handshake)
     record : called with ``(direction, parts, seq, frame, model_version)`` for every message
@@ -62,28 +157,41 @@ class LearnerLink:
                  lag: int = 8, timeout: float = 300.0,
                  record: Callable[[str, list, str, int, int], None] | None = None,
                  context: zmq.Context | None = None) -> None:
-        if mode not in ("deterministic", "async"):
+        if mode not in POLICIES:
             raise ValueError(f"mode must be deterministic or async, not {mode!r}")
         self.hello = hello
         self.mode = mode
+        self.policy: Policy = POLICIES[mode]()
         self.lag = max(1, lag)
         self.timeout = timeout
         self.record = record
         self.stats = LinkStats()
         self.sock = (context or zmq.Context.instance()).socket(zmq.DEALER)
-        # Async: a short linger so the final bye usually leaves, without hanging on a stopped
-        # learner.
-        self.sock.setsockopt(zmq.LINGER, 500 if mode == "async" else 2000)
+        self.sock.setsockopt(zmq.LINGER, self.policy.linger_ms)
         self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
         self.sock.setsockopt(zmq.RCVHWM, 1000)
         self.sock.connect(endpoint)
         self.seq: str | None = None
         self.frame = 0  # last frame sent
-        self.model_version = 0  # version the tracker is using; set by whoever applies weights
+        self._model_version = 0  # version the tracker is using: see applied()
         self._acks: dict[int, int] = {}
         self._weights: dict[int, P.Weights] = {}
         self._done: P.SeqDone | None = None
         self.welcome: P.Welcome | None = None
+
+    @property
+    def model_version(self) -> int:
+        """The model version the tracker describes with, as last told by :meth:`applied`."""
+        return self._model_version
+
+    def applied(self, version: int) -> None:
+        """Tell the link which model version the tracker now uses.
+
+        Call it after resetting to the pretrained weights (version 0) and after handling
+        weights from :meth:`weights_due`. The version is recorded with every message, and
+        deterministic mode fetches the weights an ack names only when they differ from it.
+        """
+        self._model_version = version
 
     # ------------------------------------------------------------ plumbing
 
@@ -118,8 +226,8 @@ class LearnerLink:
             if msg.model != self.hello.model:
                 raise LearnerError(f"weights for {msg.model!r}, this stream runs "
                                    f"{self.hello.model!r}")
-            if self.mode == "async":
-                self._weights.clear()  # only the newest matters when nobody waits
+            if self.policy.newest_weights_only:
+                self._weights.clear()
             self._weights[msg.version] = msg
         elif isinstance(msg, P.Ack):
             if msg.seq == self.seq:
@@ -131,22 +239,21 @@ class LearnerLink:
         elif isinstance(msg, P.Error):
             self.stats.refused += 1
             self.stats.errors.append(f"{msg.code}: {msg.message}")
-            if self.mode == "deterministic":
+            if self.policy.errors_fatal:
                 raise LearnerError(f"the learner refused {msg.about or 'a message'}: "
                                    f"{msg.message}")
         return True
 
-    def _wait(self, ready: Callable[[], bool], what: str, limit: float | None = None,
-              fail: bool = True) -> bool:
-        """Take in messages until ``ready()``, for at most ``limit`` seconds (default: the
-        link's timeout); then raise :class:`LearnerError` naming ``what``, or with
-        ``fail=False`` return False."""
-        limit = self.timeout if limit is None else limit
+    def _wait(self, ready: Callable[[], bool], what: str, within: _Wait | None = None) -> bool:
+        """Take in messages until ``ready()``, for at most ``within.limit`` seconds (default:
+        the link's timeout, required); then raise :class:`LearnerError` naming ``what`` or, if
+        the answer was not required, return False."""
+        limit, required = within or _Wait(self.timeout, required=True)
         deadline = time.monotonic() + limit
         while not ready():
             left = deadline - time.monotonic()
             if left <= 0:
-                if fail:
+                if required:
                     raise LearnerError(f"no {what} from the learner within {limit:.0f}s")
                 return False
             self._receive(int(min(left, 1.0) * 1000) + 1)
@@ -167,29 +274,29 @@ class LearnerLink:
         stream in order once it runs, and the tracker never waits on it.
         """
         self._send(self.hello)
-        deterministic = self.mode == "deterministic"
-        wait = self.timeout if deterministic else min(self.timeout, HANDSHAKE_WAIT)
+        wait = self.policy.handshake_wait(self.timeout)
         answered = self._wait(lambda: self.welcome is not None or bool(self.stats.errors),
-                              "welcome", limit=wait, fail=deterministic)
+                              "welcome", wait)
         if self.stats.errors:
             raise LearnerError(f"the learner refused the handshake: {self.stats.errors[-1]}")
         if not answered:
-            print(f"[tracker] no welcome from the learner within {wait:.0f}s; going on "
-                  "without it (async)", file=sys.stderr, flush=True)
+            print(f"[tracker] no welcome from the learner within {wait.limit:.0f}s; going on "
+                  f"without it ({self.policy.name})", file=sys.stderr, flush=True)
         return self.welcome
 
     def start_sequence(self, seq: str, reset: bool = True) -> None:
         self.seq, self._acks, self._done, self.frame = seq, {}, None, 0
         self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
-                   block=self.mode == "deterministic")
-        if self.mode == "deterministic":
-            self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start")
+                   block=self.policy.blocking_sends)
+        wait = self.policy.seq_start_wait(self.timeout)
+        if wait is not None:
+            self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start", wait)
 
     def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray) -> bool:
         """Stream one frame's patches; in async mode returns False when it had to be dropped."""
         self.frame = frame
         ok = self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame,
-                                boxes=boxes, patches=patches), block=self.mode == "deterministic")
+                                boxes=boxes, patches=patches), block=self.policy.blocking_sends)
         if ok:
             self.stats.sent += 1
         else:
@@ -202,41 +309,17 @@ class LearnerLink:
         Deterministic: blocks until frame ``frame - lag`` (or the sequence start) is
         acknowledged and returns the version named there. Async: the newest weights received.
         """
-        if self.mode == "async":
-            self._drain()  # _receive keeps only the newest weights in async mode
-            return self._weights.pop(max(self._weights)) if self._weights else None
-        target = max(frame - self.lag, 0)  # 0: the seq_start acknowledgement
-        self._wait(lambda: target in self._acks, f"acknowledgement of frame {target}")
-        self._drain()
-        version = self._acks[target]
-        for f in [f for f in self._acks if f < target]:
-            del self._acks[f]
-        for v in [v for v in self._weights if v < version]:
-            del self._weights[v]
-        if version != self.model_version and version not in self._weights:
-            # Weights precede the ack naming them on this pipe, so these were never pushed to
-            # us: we joined after they were published (another stream trained them), or they
-            # were dropped on a full queue. Catch up with the learner's current weights.
-            self.stats.fetched += 1
-            self._send(P.GetWeights(stream=self.hello.stream))
-            self._wait(lambda: any(v >= version for v in self._weights),
-                       f"weights of version {version} or later")
-            newest = max(self._weights)
-            return self._weights.pop(newest)
-        return self._weights.pop(version, None)
+        return self.policy.weights_due(self, frame)
 
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
         """Close the sequence; returns the learner's summary, or None if it did not come in
         time (async mode waits at most ``wait`` seconds, default 2)."""
         sent = self._send(P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames),
-                          block=self.mode == "deterministic")
+                          block=self.policy.blocking_sends)
         if not sent:
             return None
-        if self.mode == "deterministic":
-            self._wait(lambda: self._done is not None, "seq_done")
-        else:
-            self._wait(lambda: self._done is not None, "seq_done",
-                       limit=2.0 if wait is None else wait, fail=False)
+        self._wait(lambda: self._done is not None, "seq_done",
+                   self.policy.seq_done_wait(self.timeout, wait))
         done, self.seq = self._done, None
         return done
 

@@ -56,7 +56,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     if describer.reset():
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
     if link:
-        link.model_version = 0
+        link.applied(describer.version)  # 0: reset to the pretrained weights
         link.start_sequence(seq.name, reset=True)
         sent0, dropped0 = link.stats.sent, link.stats.dropped
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
@@ -80,7 +80,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                         tracker.redescribe(describer.describe)
                         report.swaps.append({"frame": frame, "version": weights.version,
                                              "digest": weights.digest})
-                    link.model_version = describer.version
+                    link.applied(describer.version)
             descriptors = describer.describe(patches)
             tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame

@@ -7,7 +7,8 @@ from collections.abc import Callable
 import numpy as np
 
 from shared.config import TrackerConfig
-from tracker_proc.association import cosine_distance, min_cost_matching
+from shared.distance import cosine_distance_np
+from tracker_proc.association import min_cost_matching
 from tracker_proc.track import Track
 
 
@@ -32,9 +33,8 @@ class Tracker:
     def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
                patches: np.ndarray) -> list[int]:
         """Associate one frame; returns the track id given to each detection, in order."""
-        cost = cosine_distance(np.stack([t.descriptor for t in self.live]) if self.live
-                               else np.zeros((0, descriptors.shape[1] if descriptors.ndim == 2
-                                              else 0)), descriptors)
+        tracks = np.stack([t.descriptor for t in self.live]) if self.live else np.zeros((0, 0))
+        cost = cosine_distance_np(tracks, descriptors, normalize=True)
         matches, unmatched_tracks, unmatched_dets = min_cost_matching(cost, self.config.max_cost)
         ids = [0] * len(boxes)
         for t, d in matches:
