@@ -68,6 +68,14 @@ def state_digest(tensors: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _unique_keys(pairs: list[tuple]) -> dict:
+    """PROTOCOL.md, "Framing": a map that holds a key twice has no meaning; do not act on it."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise ValueError("a map holds the same key twice")
+    return out
+
+
 @dataclass
 class WeightsInfo:
     version: int
@@ -112,9 +120,10 @@ class Learner:
 
     def _take(self, parts: list[bytes]) -> None:
         try:
-            h = msgpack.unpackb(parts[0], raw=False)
+            h = msgpack.unpackb(parts[0], raw=False, object_pairs_hook=_unique_keys)
         except Exception as exc:
-            raise LearnerError(f"the learner sent a header that is not msgpack: {exc}") from None
+            raise LearnerError(
+                f"the learner sent a header that is not valid msgpack: {exc}") from None
         if not isinstance(h, dict) or h.get("v") != PROTOCOL_VERSION:
             raise LearnerError(f"the learner speaks another protocol: {str(h)[:80]}")
         try:

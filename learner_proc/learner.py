@@ -12,7 +12,15 @@ from learner_proc.buffers import Buffer, update_buffers
 from learner_proc.loss import cosine_triplet_loss
 from learner_proc.triplets import Triplet, mine_triplets
 from shared.config import LearnerConfig
-from shared.models import build_model, describe, embed, load_state, model_state, to_input
+from shared.models import (
+    arch_spec,
+    build_model,
+    describe,
+    embed,
+    load_state,
+    model_state,
+    to_input,
+)
 
 
 @dataclass
@@ -91,6 +99,15 @@ class OnlineLearner:
 
     def state(self) -> dict[str, np.ndarray]:
         return model_state(self.model)
+
+    def describe(self, patches: np.ndarray) -> np.ndarray:
+        """Descriptors of ``(N, S, S, 3)`` uint8 RGB ``patches`` with the current weights: an
+        ``(N, D)`` float32 array of unit rows (``(0, D)`` for no patches). Learns nothing and
+        changes no buffer, triplet or version."""
+        if len(patches) == 0:
+            return np.zeros((0, arch_spec(self.arch).dim), dtype=np.float32)
+        self.model.eval()
+        return describe(self.model, patches, self.device)
 
     def observe(self, stream: str, frame: int, patches: np.ndarray) -> StepReport:
         """Take in one frame of one stream; maybe take an optimisation step.

@@ -4,6 +4,11 @@ One ROUTER socket serves every stream. Per stream the calls must come in the ord
 ``hello → (seq_start → frame* → seq_end)* → bye``; anything else is answered with an
 :class:`~shared.protocol.Error` and dropped without touching any state. ``describe`` and
 ``get_weights`` are allowed at any time after ``hello``.
+
+Precedence (PROTOCOL.md §8): a message is first decoded on its own (:func:`shared.protocol.decode`;
+any fault is ``bad_message``), and only a message that decodes is checked against its connection's
+session (``bad_call``). ``bye`` is never answered when accepted; one from a connection without a
+session is accepted and does nothing.
 """
 
 from __future__ import annotations
@@ -16,12 +21,11 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
 import zmq
 
 from learner_proc.learner import OnlineLearner
 from shared import protocol as P
-from shared.models import arch_spec, describe
+from shared.models import arch_spec
 
 MAX_STREAMS = 64
 MAX_ERROR_CHARS = 1000  # an error reply never echoes a peer's huge value back in full
@@ -188,6 +192,11 @@ class LearnerServer:
             self._hello(identity, session, msg)
             return
         if session is None:
+            if isinstance(msg, P.Bye):
+                # Never said hello, or its session already ended (§9): nothing left to release.
+                # bye is never answered, so this is not an error either.
+                self.log(f"bye for {msg.stream!r} from a connection without a session: ignored")
+                return
             raise P.ProtocolError(f"{msg.TYPE} before hello")
         if getattr(msg, "stream", session.hello.stream) != session.hello.stream:
             raise P.ProtocolError(f"{msg.TYPE}: stream {msg.stream!r} is not this connection's "
@@ -200,11 +209,9 @@ class LearnerServer:
             self._seq_end(identity, session, msg)
         elif isinstance(msg, P.Describe):
             self._check_patches(msg.patches, msg.TYPE)
-            d = (describe(self.learner.model.eval(), msg.patches, self.learner.device)
-                 if len(msg.patches) else np.zeros((0, self.spec.dim), dtype=np.float32))
             self.send(identity, P.Descriptors(stream=session.hello.stream, request=msg.request,
                                               model_version=self.learner.version,
-                                              descriptors=d))
+                                              descriptors=self.learner.describe(msg.patches)))
         elif isinstance(msg, P.GetWeights):
             self.send(identity, self.weights_parts())
         elif isinstance(msg, P.Bye):

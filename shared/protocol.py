@@ -313,10 +313,10 @@ def _name(h: Mapping[str, Any], key: str, *, allow_empty: bool = False) -> str:
     return value
 
 
-def _nonneg(h: Mapping[str, Any], key: str, *, upper: int = 2**53) -> int:
+def _nonneg(h: Mapping[str, Any], key: str, *, lower: int = 0, upper: int = 2**53) -> int:
     value = _get(h, key, int)
-    if not 0 <= value <= upper:
-        raise ProtocolError(f"{h['type']}: field '{key}' out of range 0..{upper}: {value}")
+    if not lower <= value <= upper:
+        raise ProtocolError(f"{h['type']}: field '{key}' out of range {lower}..{upper}: {value}")
     return value
 
 
@@ -388,14 +388,45 @@ def _weights(h: Mapping[str, Any], parts: Sequence[Part]) -> Weights:
                    seq=_name(h, "seq", allow_empty=True), frame=_nonneg(h, "frame"))
 
 
+# max_bin_len=0 / max_ext_len=0 refuse every bin and ext but the empty ones; these hooks refuse
+# those too, and a map that holds a key twice (at any depth: which copy counts would otherwise
+# depend on the peer's msgpack library).
+
+
+def _strict_map(pairs: list[tuple[Any, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[Any] = set()
+        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise ProtocolError(f"header map holds the key {_show(twice)} twice")
+    for k, v in pairs:
+        if not isinstance(k, str):
+            raise ProtocolError(f"header map key must be str, got {type(k).__name__}")
+        if isinstance(v, bytes):
+            raise ProtocolError(f"header field {_show(k)} is msgpack bin, not allowed")
+    return out
+
+
+def _strict_list(items: list[Any]) -> list[Any]:
+    if any(isinstance(v, bytes) for v in items):
+        raise ProtocolError("header holds msgpack bin, not allowed")
+    return items
+
+
+def _no_ext(code: int, data: bytes) -> Any:
+    raise ProtocolError(f"header holds msgpack ext (type {code}), not allowed")
+
+
 def decode(parts: Sequence[Part]) -> Message:
     """Decode and validate one multipart message (without the ROUTER identity part).
 
     Raises
     ------
     ProtocolError
-        Whatever is wrong: not msgpack, wrong protocol version, unknown type, a missing or
-        mistyped field, a buffer whose size does not match its announced shape, a limit exceeded.
+        Whatever is wrong: not msgpack (or msgpack with bin, ext, a non-str or repeated map key),
+        wrong protocol version, unknown type, a missing or mistyped field, a buffer whose size
+        does not match its announced shape, a limit exceeded. Decoding looks at the message
+        alone, never at any session: what it refuses is ``bad_message`` (PROTOCOL.md §8).
     """
     if not parts:
         raise ProtocolError("empty message")
@@ -404,7 +435,10 @@ def decode(parts: Sequence[Part]) -> Message:
         raise ProtocolError(f"header is {raw.nbytes} bytes, limit {MAX_HEADER_BYTES}")
     try:
         h = msgpack.unpackb(raw, raw=False, strict_map_key=True, max_bin_len=0,
-                            max_ext_len=0)
+                            max_ext_len=0, object_pairs_hook=_strict_map,
+                            list_hook=_strict_list, ext_hook=_no_ext)
+    except ProtocolError:
+        raise
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise ProtocolError(f"header is not valid msgpack: {type(exc).__name__}: {exc}") from None
     if not isinstance(h, dict):
@@ -437,7 +471,7 @@ def decode(parts: Sequence[Part]) -> Message:
         patches = _patches(h, rest)
         boxes = _float_list(h, "boxes", 4 * patches.shape[0]).reshape(-1, 4)
         return Frame(stream=_name(h, "stream"), seq=_name(h, "seq"),
-                     frame=_nonneg(h, "frame"), boxes=boxes, patches=patches)
+                     frame=_nonneg(h, "frame", lower=1), boxes=boxes, patches=patches)
     if kind == "ack":
         return Ack(stream=_name(h, "stream"), seq=_name(h, "seq"), frame=_nonneg(h, "frame"),
                    model_version=_nonneg(h, "model_version"))

@@ -214,6 +214,7 @@ UPPER = {("hello", "patch_size"): P.MAX_PATCH_SIDE, ("frame", "count"): P.MAX_PA
          ("frame", "patch_size"): P.MAX_PATCH_SIDE, ("describe", "count"): P.MAX_PATCHES,
          ("describe", "patch_size"): P.MAX_PATCH_SIDE, ("descriptors", "count"): P.MAX_PATCHES,
          ("descriptors", "dim"): 1 << 20}
+LOWER = {("frame", "frame"): 1}  # frame numbers start at 1 (0 is the seq_start's ack)
 
 
 def valid_parts(kind: str, stream: str = "fz-anon", seq: str = "q") -> tuple[dict, list[bytes]]:
@@ -229,9 +230,9 @@ def _bad_values(kind: str, fieldname: str, tag: str) -> list:
     if tag == STR:
         return not_str
     if tag == INT:
-        upper = UPPER.get((kind, fieldname), 2**53)
+        upper, lower = UPPER.get((kind, fieldname), 2**53), LOWER.get((kind, fieldname), 0)
         return [-1, -(2**63), True, False, 1.0, 2.5, float("nan"), float("inf"), "3", None,
-                [], [1], {}, upper + 1, 2**64 - 1]
+                [], [1], {}, upper + 1, 2**64 - 1, *range(lower)]
     if tag == BOOL:
         return [0, 1, "true", None, 1.5, [], {}, b""]
     if tag == NUMS:
@@ -354,6 +355,19 @@ def structured_corpus() -> list[tuple[str, list[bytes]]]:
         ("nested 500", [b"\x82\xa1v\x01\xa4type" + b"\x91" * 500 + b"\xc0"]),
         ("nested 2000", [b"\x81\xa1v" + b"\x91" * 2000 + b"\xc0"]),
     ]
+    # A key twice (msgpack-python keeps the last copy; the protocol refuses the map), and bin or
+    # ext of length zero (which the unpacker's length limits alone let through), at any depth.
+    bye = b"\xa1v\x01\xa4type\xa3bye\xa6stream\xa6fz-idle"
+    corpus += [
+        ("stream twice", [b"\x84" + bye + b"\xa6stream\xa6fz-seq"]),
+        ("v twice", [b"\x84" + bye + b"\xa1v\x01"]),
+        ("type twice", [b"\x84" + bye + b"\xa4type\xa3bye"]),
+        ("key twice in a nested map", [b"\x84" + bye + b"\xa1x\x82\xa1a\x01\xa1a\x01"]),
+        ("empty bin value", [b"\x84" + bye + b"\xa1x\xc4\x00"]),
+        ("empty bin key", [b"\x84" + bye + b"\xc4\x00\x01"]),
+        ("empty bin in an array", [b"\x84" + bye + b"\xa1x\x91\xc4\x00"]),
+        ("empty ext value", [b"\x84" + bye + b"\xa1x\xc7\x00\x01"]),
+    ]
     return corpus
 
 
@@ -458,8 +472,9 @@ def bad_field(draw) -> list[bytes]:
     elif tag == STR:
         bad = draw(_not_str)
     elif tag == INT:
-        upper = UPPER.get((kind, fieldname), 2**53)
-        bad = draw(_not_int | st.integers(-(2**63), -1) | st.integers(upper + 1, 2**64 - 1))
+        upper, lower = UPPER.get((kind, fieldname), 2**53), LOWER.get((kind, fieldname), 0)
+        bad = draw(_not_int | st.integers(-(2**63), lower - 1)
+                   | st.integers(upper + 1, 2**64 - 1))
     elif tag == BOOL:
         bad = draw(_not_bool)
     elif tag == NUMS:
@@ -522,6 +537,7 @@ def test_hypothesis_garbage_is_refused_and_changes_nothing(harness, peers, parts
         sock = peers.all[who]  # refused by decode whoever sends it
     else:
         assume(not isinstance(msg, P.Hello))  # a well-formed hello might be welcome
+        assume(not isinstance(msg, P.Bye))  # a bye without a session is ignored, not refused
         sock = peers.anon  # anything else before hello is a call-order error
     expect_refused(harness, sock, parts, repr([p[:60] for p in parts]))
 
@@ -551,7 +567,7 @@ def call_order_messages(rng: random.Random, peers: Peers, h: Harness) -> tuple[z
                                             boxes=np.zeros((0, 4)), patches=empty)), "frame idle"
     if choice == 1:  # frames going backwards or repeating
         return peers.inseq, P.encode(P.Frame(stream="fz-seq", seq="q1",
-                                             frame=rng.randint(0, inseq_last),
+                                             frame=rng.randint(1, inseq_last),
                                              boxes=np.zeros((0, 4)), patches=empty)), "backwards"
     if choice == 2:  # a frame of another sequence
         return peers.inseq, P.encode(P.Frame(stream="fz-seq", seq=rng.choice(["q2", "Q1", "q"]),
@@ -596,9 +612,9 @@ def call_order_messages(rng: random.Random, peers: Peers, h: Harness) -> tuple[z
         name = next(n for n, s in peers.names.items() if s is sock)
         return sock, P.encode(P.Describe(stream=name, request=rng.randint(0, 9),
                                          patches=off_patches)), "describe side"
-    # Anything at all before hello.
+    # Anything at all before hello (but bye: without a session it is accepted and ignored).
     msg = rng.choice([P.SeqStart(stream="fz-anon", seq="s"), P.GetWeights(stream="fz-anon"),
-                      P.Bye(stream="fz-idle"), P.SeqEnd(stream="fz-anon", seq="s", frames=0),
+                      P.SeqEnd(stream="fz-anon", seq="s", frames=0),
                       P.Frame(stream="fz-anon", seq="s", frame=1, boxes=np.zeros((0, 4)),
                               patches=empty),
                       P.Describe(stream="fz-anon", request=0, patches=off_patches)])
@@ -628,7 +644,7 @@ def bulk_messages(rng: random.Random, peers: Peers, h: Harness, count: int):
             msg = local_verdict(parts)
             if msg is None:
                 yield rng.choice(peers.all), parts, "garbled"
-            elif not isinstance(msg, P.Hello):
+            elif not isinstance(msg, (P.Hello, P.Bye)):  # bye before hello gets no answer
                 yield peers.anon, parts, "garbled, still well formed, before hello"
 
 

@@ -106,3 +106,73 @@ def header(**fields):
 def test_malformed_messages_are_refused_with_a_reason(parts, match):
     with pytest.raises(P.ProtocolError, match=match):
         P.decode(parts)
+
+
+# ------------------------------------------------------- PROTOCOL.md §2/§4 made exact (issue 6)
+
+
+def test_frame_number_zero_is_malformed_but_ack_frame_zero_is_not():
+    head = dict(type="frame", stream="s", seq="q", count=0, patch_size=0, boxes=[])
+    with pytest.raises(P.ProtocolError, match=r"'frame' out of range 1\.\."):
+        P.decode([header(**head, frame=0), b""])
+    assert P.decode([header(**head, frame=1), b""]).frame == 1
+    assert P.decode([header(type="ack", stream="s", seq="q", frame=0, model_version=0)]).frame == 0
+
+
+@pytest.mark.parametrize("boxes", [[-3, -7.5, 10, 20], [-(2**63), 2**64 - 1, 0, -1],
+                                   [2**53 + 1, -0.0, 1e300, -1e300]])
+def test_box_values_are_any_finite_numbers_negative_ints_included(boxes):
+    msg = P.decode([header(type="frame", stream="s", seq="q", frame=1, count=1, patch_size=1,
+                           boxes=boxes), b"\0" * 3])
+    np.testing.assert_array_equal(msg.boxes, np.asarray(boxes, dtype=np.float64).reshape(1, 4))
+
+
+@pytest.mark.parametrize("side", [0, 7, 227])
+def test_describe_of_no_patches_is_well_formed(side):
+    msg = P.decode([header(type="describe", stream="s", request=1, count=0, patch_size=side),
+                    b""])
+    assert isinstance(msg, P.Describe) and msg.patches.shape[0] == 0
+    parts = P.encode(P.Descriptors(stream="s", request=1, model_version=0,
+                                   descriptors=np.zeros((0, 9216), np.float32)))
+    assert msgpack.unpackb(parts[0])["dim"] == 9216  # D, also for no rows
+    out = P.decode([parts[0], np.asarray(parts[1]).tobytes()])
+    assert out.descriptors.shape == (0, 9216)
+
+
+def _bye(*pairs: bytes) -> bytes:
+    """A bye header built by hand from already-packed key/value pairs (msgpack-python cannot
+    pack a map with a repeated key)."""
+    body = [b"\xa1v\x01", b"\xa4type\xa3bye", *pairs]
+    return bytes([0x80 | len(body)]) + b"".join(body)
+
+
+@pytest.mark.parametrize("raw,match", [
+    (_bye(b"\xa6stream\xa1s", b"\xa6stream\xa1t"), "'stream' twice"),
+    (_bye(b"\xa6stream\xa1s", b"\xa1v\x01"), "'v' twice"),
+    (_bye(b"\xa6stream\xa1s", b"\xa1x\x82\xa1a\x01\xa1a\x02"), "'a' twice"),  # nested map
+    (_bye(b"\xa6stream\xa1s", b"\xa1x\xc4\x00"), "bin"),  # zero-length bin value
+    (_bye(b"\xa6stream\xa1s", b"\xc4\x00\x01"), "str"),  # zero-length bin key
+    (_bye(b"\xa6stream\xa1s", b"\xa1x\x92\x01\xc4\x00"), "bin"),  # in an array
+    (_bye(b"\xa6stream\xa1s", b"\xa1x\xc7\x00\x05"), "ext"),  # zero-length ext
+    (_bye(b"\xa6stream\xa1s", b"\xa1x\xd4\x05\x00"), "ext"),
+    (b"\xc7\x00\x05", "ext"),
+])
+def test_repeated_keys_bin_and_ext_are_refused_at_any_depth(raw, match):
+    with pytest.raises(P.ProtocolError, match=match):
+        P.decode([raw])
+
+
+def test_hand_built_header_without_repeats_decodes():
+    assert P.decode([_bye(b"\xa6stream\xa1s", b"\xa1x\x82\xa1a\x01\xa1b\x92\x01\xa0")]) == P.Bye(
+        stream="s")
+
+
+def test_repeated_key_in_a_tensor_spec_is_refused():
+    tensors = {"w": np.ones(2, np.float32)}
+    msg = P.weights_message("alexnet3", 1, tensors)
+    parts = [bytes(memoryview(p).cast("B")) for p in P.encode(msg)]
+    spec = b"\x83\xa4name\xa1w\xa5dtype\xa3<f4\xa5shape\x91\x02"
+    assert spec in parts[0]
+    twice = spec.replace(b"\x83", b"\x84", 1) + b"\xa4name\xa1w"
+    with pytest.raises(P.ProtocolError, match="'name' twice"):
+        P.decode([parts[0].replace(spec, twice), parts[1]])

@@ -1,0 +1,303 @@
+"""Which reply the learner gives, case by case, as PROTOCOL.md §3, §4 and §8 state it.
+
+A real :class:`LearnerServer` serves in a thread on a private ipc endpoint. Its model has random
+weights (these tests are about replies, not learning), so nothing is downloaded or loaded.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import re
+import shutil
+import sys
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+import zmq
+
+import learner_proc.server as server_module
+from learner_proc.learner import OnlineLearner
+from learner_proc.server import LearnerServer
+from shared import protocol as P
+from shared.digest import state_digest
+from shared.models import arch_spec, build_model, describe, model_state
+
+ARCH = "alexnet3"
+SPEC = arch_spec(ARCH)
+SIDE = SPEC.patch_size
+REPLY_MS = 20_000
+QUIET_MS = 300  # how long "no answer" is waited for before a probe proves it
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "external_tracker.py"
+
+
+class Server:
+    def __init__(self) -> None:
+        torch.manual_seed(0)
+        self.learner = OnlineLearner(ARCH, model_state(build_model(ARCH)))
+        self.dir = tempfile.mkdtemp(prefix="dsr-")
+        self.ctx = zmq.Context()
+        self.log: list[str] = []
+        self.server = LearnerServer(self.learner, f"ipc://{self.dir}/learner.sock",
+                                    log=self.log.append, context=self.ctx, stream_timeout=3600)
+        self.thread = threading.Thread(target=self.server.serve, daemon=True)
+        self.thread.start()
+        self.names = (f"s{i}" for i in range(10**6))
+
+    def dealer(self) -> zmq.Socket:
+        sock = self.ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(self.server.endpoint)
+        return sock
+
+    def recv(self, sock: zmq.Socket) -> P.Message:
+        assert sock.poll(REPLY_MS, zmq.POLLIN), f"no reply; log tail {self.log[-3:]}"
+        return P.decode(sock.recv_multipart())
+
+    def ask(self, sock: zmq.Socket, parts: list) -> P.Message:
+        sock.send_multipart(parts)
+        return self.recv(sock)
+
+    def session(self, *, seq: str | None = None) -> tuple[zmq.Socket, str]:
+        """A connection that said hello (and, with ``seq``, started it, reset off)."""
+        sock, name = self.dealer(), next(self.names)
+        hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=False)
+        assert isinstance(self.ask(sock, P.encode(hello)), P.Welcome)
+        if seq is not None:
+            ack = self.ask(sock, P.encode(P.SeqStart(stream=name, seq=seq, reset=False)))
+            assert isinstance(ack, P.Ack) and ack.frame == 0
+        return sock, name
+
+    def close(self) -> None:
+        self.server.stop()
+        self.thread.join(10)
+        self.ctx.destroy(linger=0)
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def srv():
+    s = Server()
+    yield s
+    s.close()
+
+
+def pack(header: dict) -> bytes:
+    return msgpack.packb(header, use_bin_type=True)
+
+
+def empty_frame(stream: str, seq: str, frame: int) -> list:
+    return P.encode(P.Frame(stream=stream, seq=seq, frame=frame, boxes=np.zeros((0, 4)),
+                            patches=np.zeros((0, SIDE, SIDE, 3), np.uint8)))
+
+
+def with_pair(parts: list, key: bytes, value: bytes) -> list:
+    """``parts`` with one more key/value pair packed by hand into the header map (msgpack-python
+    cannot pack a repeated key); header must be a fixmap."""
+    head = bytes(memoryview(parts[0]).cast("B"))
+    assert 0x80 <= head[0] < 0x8f
+    return [bytes([head[0] + 1]) + head[1:] + key + value, *parts[1:]]
+
+
+def state(s: Server) -> tuple:
+    lr = s.learner
+    return (lr.version, lr.batches, len(lr.pending), state_digest(lr.state()),
+            {n: (st.frames, st.last_frame, len(st.buffers)) for n, st in lr.streams.items()},
+            {i: (x.hello.stream, x.seq, x.last_frame) for i, x in s.server.sessions.items()})
+
+
+def expect_error(s: Server, sock: zmq.Socket, parts: list, code: str, about: str) -> P.Error:
+    before, errors = state(s), s.server.errors
+    reply = s.ask(sock, parts)
+    assert isinstance(reply, P.Error), reply
+    assert (reply.code, reply.about) == (code, about), reply
+    assert s.server.errors == errors + 1
+    assert state(s) == before, "a refused message changed the learner's state"
+    return reply
+
+
+def expect_no_answer(s: Server, sock: zmq.Socket, parts: list) -> None:
+    """Nothing comes back for ``parts``: the answer to a probe sent after it comes first."""
+    errors = s.server.errors
+    sock.send_multipart(parts)
+    assert not sock.poll(QUIET_MS, zmq.POLLIN)
+    probe = s.ask(sock, P.encode(P.GetWeights(stream="probe")))  # refused, session or not
+    assert isinstance(probe, P.Error) and probe.about == "get_weights", probe
+    assert s.server.errors == errors + 1  # the probe's refusal only
+
+
+def has_session(s: Server, sock: zmq.Socket) -> bool:
+    reply = s.ask(sock, P.encode(P.SeqEnd(stream="probe", seq="probe", frames=0)))
+    assert isinstance(reply, P.Error) and reply.code == "bad_call", reply
+    return "before hello" not in reply.message
+
+
+# ------------------------------------------------------------------- §8: which error wins
+
+
+def test_a_malformed_message_is_bad_message_whatever_the_state(srv):
+    anon = srv.dealer()
+    sock, name = srv.session(seq="q")
+    bare = {"v": 1, "type": "seq_done"}
+    for who, stream in ((anon, "x"), (sock, name)):
+        expect_error(srv, who, [pack(bare)], "bad_message", "")  # not bad_call: step 1 first
+        expect_error(srv, who, [pack({**bare, "stream": stream})], "bad_message", "")
+    # A malformed hello before any hello, and one from a connection that already has a session.
+    for who in (anon, sock):
+        expect_error(srv, who, [pack({"v": 1, "type": "hello", "stream": "h", "model": ARCH,
+                                      "norm": SPEC.norm})], "bad_message", "")
+    # A malformed frame that is also out of order (wrong sequence, number going back).
+    expect_error(srv, sock, [pack({"v": 1, "type": "frame", "stream": name, "seq": "zz",
+                                   "frame": 1, "count": 1, "patch_size": SIDE, "boxes": []}),
+                             b""], "bad_message", "")
+    assert has_session(srv, sock) and not has_session(srv, anon)
+
+
+@pytest.mark.parametrize("kind", ["welcome", "ack", "seq_done", "weights", "descriptors",
+                                  "error"])
+def test_a_well_formed_learner_to_tracker_type_is_bad_call(srv, kind):
+    sock, name = srv.session()
+    msg = {
+        "welcome": P.Welcome(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm,
+                             model_version=0, digest="ab", batch_size=20, buffer_length=19),
+        "ack": P.Ack(stream=name, seq="q", frame=1, model_version=0),
+        "seq_done": P.SeqDone(stream=name, seq="q", frames=1, triplets=0, batches=0,
+                              model_version=0),
+        "weights": P.weights_message(ARCH, 1, {"w": np.ones(2, np.float32)}, stream=name),
+        "descriptors": P.Descriptors(stream=name, request=1, model_version=0,
+                                     descriptors=np.zeros((1, 4), np.float32)),
+        "error": P.Error(code="bad_call", message="m"),
+    }[kind]
+    expect_error(srv, sock, P.encode(msg), "bad_call", kind)
+    expect_error(srv, srv.dealer(), P.encode(msg), "bad_call", kind)  # before hello too
+
+
+# ---------------------------------------------------------------- §2/§4: frame, boxes, keys
+
+
+def test_frame_zero_is_bad_message_and_a_repeated_number_bad_call(srv):
+    sock, name = srv.session(seq="q")
+    expect_error(srv, sock, empty_frame(name, "q", 0), "bad_message", "")
+    ack = srv.ask(sock, empty_frame(name, "q", 1))
+    assert isinstance(ack, P.Ack) and ack.frame == 1
+    expect_error(srv, sock, empty_frame(name, "q", 1), "bad_call", "frame")
+
+
+def test_negative_box_values_are_accepted(srv):
+    sock, name = srv.session(seq="q")
+    patches = np.full((1, SIDE, SIDE, 3), 9, np.uint8)
+    parts = P.encode(P.Frame(stream=name, seq="q", frame=1, boxes=np.zeros((1, 4)),
+                             patches=patches))
+    head = msgpack.unpackb(parts[0])
+    head["boxes"] = [-12, -3.5, 40, -(2**63)]  # negative ints, a huge one, negative float
+    ack = srv.ask(sock, [pack(head), parts[1]])
+    assert isinstance(ack, P.Ack) and ack.frame == 1, ack
+
+
+def test_repeated_keys_and_empty_bin_are_bad_message(srv):
+    sock, name = srv.session()
+    get = P.encode(P.GetWeights(stream=name))
+    expect_error(srv, sock, with_pair(get, b"\xa6stream", b"\xa5other"), "bad_message", "")
+    expect_error(srv, sock, with_pair(get, b"\xa6stream", b"\xa0"), "bad_message", "")
+    expect_error(srv, sock, with_pair(get, b"\xa1x", b"\xc4\x00"), "bad_message", "")
+    expect_error(srv, sock, with_pair(get, b"\xa1x", b"\xc7\x00\x01"), "bad_message", "")
+    assert isinstance(srv.ask(sock, with_pair(get, b"\xa1x", b"\xa0")), P.Weights)  # unknown key
+
+
+# -------------------------------------------------------------------------------- describe
+
+
+@pytest.mark.parametrize("side", [0, 5, SIDE])
+def test_describe_of_no_patches_answers_no_descriptors(srv, side):
+    sock, name = srv.session()
+    head = pack({"v": 1, "type": "describe", "stream": name, "request": 7, "count": 0,
+                 "patch_size": side})
+    sock.send_multipart([head, b""])
+    assert sock.poll(REPLY_MS, zmq.POLLIN)
+    raw = sock.recv_multipart()
+    assert len(raw) == 2 and raw[1] == b""
+    assert msgpack.unpackb(raw[0])["dim"] == SPEC.dim
+    reply = P.decode(raw)
+    assert isinstance(reply, P.Descriptors) and reply.request == 7
+    assert reply.descriptors.shape == (0, SPEC.dim)
+
+
+def test_describe_goes_through_the_learners_public_method(srv, monkeypatch):
+    calls = []
+    real = srv.learner.describe
+
+    def spy(patches):
+        calls.append(patches.shape)
+        return real(patches)
+
+    monkeypatch.setattr(srv.learner, "describe", spy)
+    sock, name = srv.session()
+    patches = np.random.default_rng(3).integers(0, 256, (2, SIDE, SIDE, 3), dtype=np.uint8)
+    reply = srv.ask(sock, P.encode(P.Describe(stream=name, request=1, patches=patches)))
+    assert isinstance(reply, P.Descriptors) and calls == [(2, SIDE, SIDE, 3)]
+    np.testing.assert_allclose(reply.descriptors, real(patches), rtol=0, atol=0)
+    assert not re.search(r"learner\.model\b", inspect.getsource(server_module))
+
+
+def test_learner_describe_changes_nothing():
+    torch.manual_seed(1)
+    lr = OnlineLearner(ARCH, model_state(build_model(ARCH)))
+    patches = np.random.default_rng(4).integers(0, 256, (3, SIDE, SIDE, 3), dtype=np.uint8)
+    before = (lr.version, lr.batches, len(lr.pending), state_digest(lr.state()), dict(lr.streams))
+    d = lr.describe(patches)
+    assert d.dtype == np.float32 and d.shape == (3, SPEC.dim)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(d, describe(lr.model.eval(), patches, lr.device))
+    assert lr.describe(patches[:0]).shape == (0, SPEC.dim)
+    assert (lr.version, lr.batches, len(lr.pending), state_digest(lr.state()),
+            dict(lr.streams)) == before
+
+
+# ------------------------------------------------------------------------------------- bye
+
+
+def test_bye_without_a_session_is_never_answered(srv):
+    anon = srv.dealer()
+    expect_no_answer(srv, anon, P.encode(P.Bye(stream="never-said-hello")))
+    sock, name = srv.session(seq="q")  # bye with a sequence open: no seq_done, no answer
+    expect_no_answer(srv, sock, P.encode(P.Bye(stream=name)))
+    assert not has_session(srv, sock)
+    expect_no_answer(srv, sock, P.encode(P.Bye(stream=name)))  # said twice: still nothing
+    assert name not in srv.learner.streams
+    hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=False)
+    assert isinstance(srv.ask(sock, P.encode(hello)), P.Welcome)  # the name is free again
+    assert has_session(srv, sock)
+
+
+def test_a_refused_bye_is_still_answered(srv):
+    sock, _ = srv.session()
+    _, other = srv.session()
+    expect_error(srv, sock, P.encode(P.Bye(stream=other)), "bad_call", "bye")
+    expect_error(srv, sock, [pack({"v": 1, "type": "bye", "stream": ""})], "bad_message", "")
+    expect_error(srv, srv.dealer(), [pack({"v": 1, "type": "bye"})], "bad_message", "")
+    assert has_session(srv, sock)
+
+
+# -------------------------------------------------------------- the example, same rule (§2)
+
+
+def _load_example() -> Any:
+    spec = importlib.util.spec_from_file_location("external_tracker_replies", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_example_does_not_act_on_a_header_with_a_repeated_key():
+    ext = _load_example()
+    client = ext.Learner.__new__(ext.Learner)  # no socket: only the header check is exercised
+    ack = P.encode(P.Ack(stream="s", seq="q", frame=1, model_version=2))
+    with pytest.raises(ext.LearnerError, match="twice"):
+        client._take(with_pair(ack, b"\xa5frame", b"\x05"))
