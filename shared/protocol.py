@@ -281,7 +281,9 @@ def _show(value: Any) -> str:
 
 def part_view(part: Part) -> memoryview:
     """A byte view of a part without copying (zmq.Frame, bytes, memoryview or numpy array)."""
-    return memoryview(getattr(part, "buffer", part)).cast("B")
+    view = memoryview(getattr(part, "buffer", part))
+    # memoryview cannot cast a view with a zero in its shape (a frame without detections).
+    return view.cast("B") if view.nbytes else memoryview(b"")
 
 
 def part_bytes(part: Part) -> bytes:

@@ -10,7 +10,7 @@ from shared import protocol as P
 from shared.runtime import float_platform
 from tools.golden import LOSS_RTOL, UPDATE_RTOL, compare, sketch, summarize
 from tools.replay import platform_note
-from tracker_proc.recording import Record
+from tracker_proc.recording import Record, Recorder, fingerprint, read_recording
 
 REF = {"w": np.linspace(-1, 1, 5000, dtype=np.float32).reshape(50, 100),
        "b": np.zeros(50, np.float32)}
@@ -100,3 +100,16 @@ def test_replay_says_when_a_recording_comes_from_another_float_platform():
     note = platform_note({"meta": {"platform": {**here, "cpu_capability": "OTHER"}}})
     assert note and "cpu_capability 'OTHER'" in note and "bit for bit" in note
     assert "does not name" in platform_note({"meta": {}})
+
+
+def test_a_frame_without_detections_is_recorded(tmp_path):
+    empty = P.Frame(stream="t", seq="S", frame=1, boxes=np.zeros((0, 4)),
+                    patches=np.zeros((0, 227, 227, 3), np.uint8))
+    parts = P.encode(empty)
+    rec = Recorder(tmp_path / "r.rec", stream="t")
+    rec.write("out", parts, "S", 1, 0)
+    rec.close()
+    _, records = read_recording(tmp_path / "r.rec")
+    (got,) = list(records)
+    assert got.parts[1] == b"" and got.fingerprint() == fingerprint(parts)
+    assert P.decode(got.parts).patches.shape == (0, 227, 227, 3)

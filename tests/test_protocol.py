@@ -176,3 +176,13 @@ def test_repeated_key_in_a_tensor_spec_is_refused():
     twice = spec.replace(b"\x83", b"\x84", 1) + b"\xa4name\xa1w"
     with pytest.raises(P.ProtocolError, match="'name' twice"):
         P.decode([parts[0].replace(spec, twice), parts[1]])
+
+
+def test_part_view_of_empty_and_shaped_buffers():
+    # A frame without detections sends (0, S, S, 3) patches: recordings and fingerprints take it.
+    assert P.part_view(np.zeros((0, 227, 227, 3), np.uint8)).nbytes == 0
+    assert P.part_bytes(np.arange(6, dtype="<u2").reshape(2, 3)) == np.arange(6, dtype="<u2"
+                                                                             ).tobytes()
+    parts = P.encode(P.Frame(stream="s", seq="q", frame=1, boxes=np.zeros((0, 4)),
+                             patches=np.zeros((0, 227, 227, 3), np.uint8)))
+    assert [P.part_bytes(p) for p in parts][1] == b""
