@@ -78,6 +78,12 @@ def test_learner_publishes_and_tracker_swaps_between_frames(recorded_run):
     # Deterministic mode: buffers fill at frame 19 at the earliest, so with lag 8 nothing can
     # be applied before frame 27; a swap is applied at the start of a frame, never mid-frame.
     assert min(frames) >= 19 + 8
+    # Where the time went (machine-dependent, so only its shape is checked).
+    assert len(report["swap_ms"]) == len(swaps) and len(report["swap_delay_ms"]) >= len(swaps)
+    assert set(report["stage_ms"]) == {"decode", "crop", "wire", "learner_wait", "swap",
+                                       "describe", "associate"}
+    patches = report["detections"] - report["empty_boxes"]
+    assert patches > 0 and report["wire_bytes"] > patches * 227 * 227 * 3
     assert (recorded_run / f"{SEQ_ARGS['name']}.metrics.json").exists()
 
 

@@ -47,6 +47,9 @@ class LinkStats:
     refused: int = 0
     fetched: int = 0  # weights asked for with get_weights because they were not pushed to us
     malformed: int = 0  # messages from the learner that failed validation, dropped
+    bytes_sent: int = 0  # every part of every message sent, headers included
+    # Milliseconds from taking weights off the socket to the tracker using them (applied()).
+    swap_delays_ms: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
 
 
@@ -176,6 +179,7 @@ class LearnerLink:
         self._model_version = 0  # version the tracker is using: see applied()
         self._acks: dict[int, int] = {}
         self._weights: dict[int, P.Weights] = {}
+        self._arrived: dict[int, float] = {}  # version -> perf_counter() when taken in
         self._done: P.SeqDone | None = None
         self.welcome: P.Welcome | None = None
 
@@ -191,6 +195,10 @@ class LearnerLink:
         weights from :meth:`weights_due`. The version is recorded with every message, and
         deterministic mode fetches the weights an ack names only when they differ from it.
         """
+        arrived = self._arrived.pop(version, None)
+        if arrived is not None and version != self._model_version:
+            self.stats.swap_delays_ms.append(1000 * (time.perf_counter() - arrived))
+        self._arrived = {v: t for v, t in self._arrived.items() if v > version}
         self._model_version = version
 
     # ------------------------------------------------------------ plumbing
@@ -201,6 +209,7 @@ class LearnerLink:
             self.sock.send_multipart(parts, copy=False, flags=0 if block else zmq.NOBLOCK)
         except zmq.Again:
             return False
+        self.stats.bytes_sent += sum(P.part_view(p).nbytes for p in parts)
         if self.record:
             self.record("out", parts, self.seq or "", self.frame, self.model_version)
         return True
@@ -229,6 +238,7 @@ class LearnerLink:
             if self.policy.newest_weights_only:
                 self._weights.clear()
             self._weights[msg.version] = msg
+            self._arrived[msg.version] = time.perf_counter()
         elif isinstance(msg, P.Ack):
             if msg.seq == self.seq:
                 self._acks[msg.frame] = msg.model_version

@@ -17,6 +17,7 @@ from tracker_proc.link import LearnerLink
 from tracker_proc.metrics import evaluate
 from tracker_proc.motio import Sequence, read_mot_file, write_results
 from tracker_proc.patches import crop_patches
+from tracker_proc.stopwatch import Stopwatch
 from tracker_proc.tracker import Tracker
 
 
@@ -35,6 +36,14 @@ class SequenceReport:
     sent: int = 0
     dropped: int = 0
     learner: dict | None = None  # the learner's seq_done summary
+    # Timing, machine-dependent (never compared between runs): mean milliseconds per frame of
+    # each stage, frame-time percentiles, milliseconds to install each swap (load the weights,
+    # re-describe the live tracks), from weights taken in to weights in use, bytes sent.
+    stage_ms: dict[str, float] = field(default_factory=dict)
+    frame_ms: dict[str, float] = field(default_factory=dict)
+    swap_ms: list[float] = field(default_factory=list)
+    swap_delay_ms: list[float] = field(default_factory=list)
+    wire_bytes: int = 0
     metrics: dict | None = None
     results: str = ""
 
@@ -59,31 +68,43 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         link.applied(describer.version)  # 0: reset to the pretrained weights
         link.start_sequence(seq.name, reset=True)
         sent0, dropped0 = link.stats.sent, link.stats.dropped
+        bytes0, delays0 = link.stats.bytes_sent, len(link.stats.swap_delays_ms)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
+    watch = Stopwatch()
     start = time.perf_counter()
     try:
         # disable=None: a bar on a terminal, silence in logs and pipes.
         bar = tqdm(range(1, n_frames + 1), desc=seq.name, unit="frame", leave=False,
                    disable=None if progress is None else not progress)
         for frame in bar:
-            image = seq.read_frame(frame)
+            with watch("decode"):
+                image = seq.read_frame(frame)
             dets = seq.frame_detections(frame)
-            patches, kept = crop_patches(image, dets, patch_size)
+            with watch("crop"):
+                patches, kept = crop_patches(image, dets, patch_size)
             boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
             report.detections += len(dets)
             report.empty_boxes += len(dets) - len(kept)
             if link:
-                link.send_frame(frame, boxes, patches)
-                weights = link.weights_due(frame)
+                with watch("wire"):
+                    link.send_frame(frame, boxes, patches)
+                with watch("learner_wait"):  # deterministic: the ack of frame - lag
+                    weights = link.weights_due(frame)
                 if weights is not None:
-                    if describer.swap(weights.tensors, weights.version, weights.digest):
-                        tracker.redescribe(describer.describe)
-                        report.swaps.append({"frame": frame, "version": weights.version,
-                                             "digest": weights.digest})
+                    t0 = time.perf_counter()
+                    with watch("swap"):
+                        if describer.swap(weights.tensors, weights.version, weights.digest):
+                            tracker.redescribe(describer.describe)
+                            report.swaps.append({"frame": frame, "version": weights.version,
+                                                 "digest": weights.digest})
+                            report.swap_ms.append(round(1000 * (time.perf_counter() - t0), 3))
                     link.applied(describer.version)
-            descriptors = describer.describe(patches)
-            tracker.update(frame, boxes, descriptors, patches)
+            with watch("describe"):
+                descriptors = describer.describe(patches)
+            with watch("associate"):
+                tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame
+            watch.lap()
     except BaseException:
         write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
         raise
@@ -93,6 +114,10 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
+        report.wire_bytes = link.stats.bytes_sent - bytes0
+        report.swap_delay_ms = [round(d, 3) for d in link.stats.swap_delays_ms[delays0:]]
+    timing = watch.summary()
+    report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
     rows = tracker.results()
     report.tracks = len({r[1] for r in rows})
     result_path = out_dir / f"{seq.name}.txt"

@@ -1,0 +1,35 @@
+"""The tracker's stage timing: per-stage milliseconds per frame and frame-time percentiles."""
+
+from __future__ import annotations
+
+import time
+
+from tracker_proc.stopwatch import Stopwatch
+
+
+def test_stages_add_up_per_frame_and_frames_are_lapped():
+    watch = Stopwatch()
+    for _ in range(4):
+        with watch("describe"):
+            time.sleep(0.004)
+        with watch("associate"):
+            pass
+        watch.lap()
+    summary = watch.summary()
+    assert set(summary["stage_ms"]) == {"describe", "associate"}
+    assert 4 <= summary["stage_ms"]["describe"] < 50
+    assert summary["stage_ms"]["associate"] < summary["stage_ms"]["describe"]
+    frames = summary["frame_ms"]
+    assert len(watch.frame_ms) == 4 and frames["p50"] >= 4
+    assert frames["p50"] <= frames["p90"] <= frames["p99"] <= frames["max"]
+
+
+def test_a_stage_that_raises_is_still_timed():
+    watch = Stopwatch()
+    try:
+        with watch("decode"):
+            raise OSError("unreadable")
+    except OSError:
+        pass
+    assert "decode" in watch.seconds
+    assert Stopwatch().summary()["frame_ms"]["max"] == 0.0
