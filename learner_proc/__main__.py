@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 
+from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
 from shared.runtime import configure_torch
 
@@ -13,7 +14,7 @@ from shared.runtime import configure_torch
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m learner_proc", description=__doc__)
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="ZeroMQ endpoint to bind")
-    p.add_argument("--model", default="alexnet3", choices=["alexnet3", "vgg16"])
+    p.add_argument("--model", default="alexnet3", choices=sorted(ARCHS))
     p.add_argument("--weights", help="pretrained weights (.npz or torchvision .pth)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--seed", type=int, default=0)

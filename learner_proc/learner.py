@@ -11,16 +11,9 @@ import torch
 from learner_proc.buffers import Buffer, update_buffers
 from learner_proc.loss import cosine_triplet_loss
 from learner_proc.triplets import Triplet, mine_triplets
+from shared.archs import arch_spec
 from shared.config import LearnerConfig
-from shared.models import (
-    arch_spec,
-    build_model,
-    describe,
-    embed,
-    load_state,
-    model_state,
-    to_input,
-)
+from shared.models import build_model, describe, embed, load_state, model_state, to_input
 
 
 @dataclass

@@ -25,7 +25,7 @@ import zmq
 
 from learner_proc.learner import OnlineLearner
 from shared import protocol as P
-from shared.models import arch_spec
+from shared.archs import arch_spec
 
 MAX_STREAMS = 64
 MAX_ERROR_CHARS = 1000  # an error reply never echoes a peer's huge value back in full

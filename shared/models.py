@@ -7,47 +7,22 @@ L2-normalised so that cosine distance is ``1 - a @ b``.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torchvision
 from torch import nn
 
+from shared.archs import arch_spec
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-@dataclass(frozen=True)
-class ArchSpec:
-    """What a tracker must know to feed an architecture: patch side and descriptor size."""
-
-    name: str
-    patch_size: int
-    dim: int
-    norm: str = "imagenet"
-
-
-ARCHS: dict[str, ArchSpec] = {
-    "alexnet3": ArchSpec("alexnet3", 227, 256 * 6 * 6),
-    "vgg16": ArchSpec("vgg16", 224, 512 * 7 * 7),
-}
-
-
-def arch_spec(arch: str) -> ArchSpec:
-    try:
-        return ARCHS[arch]
-    except KeyError:
-        raise ValueError(f"unknown model {arch!r}; choose one of {', '.join(ARCHS)}") from None
-
-
 def build_model(arch: str, state: Mapping[str, np.ndarray] | None = None) -> nn.Module:
     """The conv feature stack of ``arch``, with ``state`` (torchvision ``features`` keys) loaded."""
-    arch_spec(arch)
-    if arch == "alexnet3":
-        model = torchvision.models.alexnet(weights=None).features
-    else:
-        model = torchvision.models.vgg16(weights=None).features
+    spec = arch_spec(arch)
+    model = getattr(torchvision.models, spec.torchvision)(weights=None).features
     if state is not None:
         load_state(model, state)
     return model

@@ -36,8 +36,8 @@ from hypothesis import strategies as st
 from learner_proc.learner import OnlineLearner
 from learner_proc.server import MAX_STREAMS, LearnerServer
 from shared import protocol as P
+from shared.archs import arch_spec
 from shared.digest import state_digest
-from shared.models import arch_spec
 from shared.weights import load_pretrained
 from tools.synth import make_sequence
 from tracker_proc.motio import load_sequence

@@ -33,8 +33,8 @@ import pytest
 import zmq
 
 from shared import protocol as P
+from shared.archs import arch_spec
 from shared.digest import state_digest
-from shared.models import arch_spec
 from shared.weights import load_pretrained
 from tools.synth import make_sequence
 from tracker_proc.recording import read_recording

@@ -26,8 +26,9 @@ import learner_proc.server as server_module
 from learner_proc.learner import OnlineLearner
 from learner_proc.server import LearnerServer
 from shared import protocol as P
+from shared.archs import arch_spec
 from shared.digest import state_digest
-from shared.models import arch_spec, build_model, describe, model_state
+from shared.models import build_model, describe, model_state
 
 ARCH = "alexnet3"
 SPEC = arch_spec(ARCH)

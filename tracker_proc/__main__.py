@@ -8,6 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
+from shared.archs import ARCHS
 from shared.config import TrackerConfig
 from shared.runtime import configure_torch, float_platform
 
@@ -19,7 +20,7 @@ def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> N
                         "after the other, the model reset to pretrained before each")
     p.add_argument("--out", default="out", metavar="DIR",
                    help="where <sequence>.txt (and .metrics.json, .run.json) go (default: out)")
-    p.add_argument("--model", default="alexnet3", choices=["alexnet3", "vgg16"],
+    p.add_argument("--model", default="alexnet3", choices=sorted(ARCHS),
                    help="descriptor CNN: AlexNet conv features (default, as in the paper) or "
                         "VGG-16's")
     p.add_argument("--mode", default="deterministic", choices=["deterministic", "async"],
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     device = configure_torch(args.device, args.threads, args.seed)
     from shared import protocol as P
-    from shared.models import arch_spec
+    from shared.archs import arch_spec
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.link import LearnerError, LearnerLink

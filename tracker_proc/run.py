@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from shared.archs import arch_spec
 from shared.config import TrackerConfig
-from shared.models import arch_spec
 from tracker_proc.describer import HotSwapDescriber
 from tracker_proc.link import LearnerLink
 from tracker_proc.metrics import evaluate
