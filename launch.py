@@ -3,6 +3,7 @@
     python launch.py --seq DIR [--out DIR] [--model alexnet3|vgg16] [--no-learning]
                      [--easy-positives] [--random-negatives] [--mode deterministic|async]
                      [--max-frames N] [--seed S] [--device auto|cpu|cuda] [--weights PATH]
+                     [--precision auto|fp32|bf16] [--threads N]
 
 The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
 and applies the weights it publishes between frames. With ``--no-learning`` no learner is
@@ -49,7 +50,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def _common(args: argparse.Namespace) -> list[str]:
     flags = ["--model", args.model, "--seed", str(args.seed), "--device", args.device,
-             "--threads", str(args.threads)]
+             "--threads", str(args.threads), "--precision", args.precision]
     if args.weights:
         flags += ["--weights", args.weights]
     return flags
@@ -86,6 +87,11 @@ def main(argv: list[str] | None = None) -> int:
         endpoint = f"ipc://{tmp}/learner.sock"
         learner_cmd = [sys.executable, "-m", "learner_proc", "--endpoint", endpoint, "--once",
                        *_common(args)]
+        if args.threads == 0 and args.mode == "deterministic":
+            # The tracker waits for the learner's acks, so its core is mostly idle while the
+            # learner trains: steps take every core (measured 12.6 -> 15.6 frames/s on PETS09
+            # on 2 cores; benchmarks/speed.py). Async trackers never wait, so no such gift.
+            learner_cmd += ["--train-threads", str(os.cpu_count() or 1)]
         if args.easy_positives:
             learner_cmd.append("--easy-positives")
         if args.random_negatives:

@@ -8,7 +8,7 @@ import sys
 
 from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
-from shared.runtime import configure_torch
+from shared.runtime import PRECISIONS, configure_torch, resolve_precision
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -19,6 +19,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: half the cores)")
+    p.add_argument("--train-threads", type=int, default=0,
+                   help="torch threads for optimisation steps (0: as --threads); launch.py "
+                        "gives them every core in deterministic mode, where the tracker waits "
+                        "while the learner trains")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="what the CNN computes in (see launch.py --help; default auto)")
     p.add_argument("--easy-positives", action="store_true")
     p.add_argument("--random-negatives", action="store_true")
     p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
@@ -30,6 +36,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     device = configure_torch(args.device, args.threads, args.seed)
+    precision, why = resolve_precision(args.precision, device)
+    print(f"[learner] precision: {precision} ({why}), device {device}", file=sys.stderr)
     from learner_proc.learner import OnlineLearner
     from learner_proc.server import LearnerServer
     from shared.weights import WeightsError, load_pretrained
@@ -42,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     config = LearnerConfig(easy_positives=args.easy_positives,
                            random_negatives=args.random_negatives, seed=args.seed)
-    learner = OnlineLearner(args.model, state, config, device)
+    learner = OnlineLearner(args.model, state, config, device, precision=precision,
+                            train_threads=args.train_threads)
     server = LearnerServer(learner, args.endpoint, once=args.once,
                            stream_timeout=args.stream_timeout)
     server.serve()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -13,7 +14,15 @@ from learner_proc.loss import cosine_triplet_loss
 from learner_proc.triplets import Triplet, mine_triplets
 from shared.archs import arch_spec
 from shared.config import LearnerConfig
-from shared.models import build_model, describe, embed, load_state, model_state, to_input
+from shared.models import (
+    autocast,
+    build_model,
+    describe,
+    embed,
+    load_state,
+    model_state,
+    to_input,
+)
 
 
 @dataclass
@@ -25,6 +34,10 @@ class StreamState:
     frames: int = 0
     triplets: int = 0
     gaps: int = 0
+    # Wall time of this stream's work (for the log; never sent, so replays stay exact).
+    describe_s: float = 0.0
+    train_s: float = 0.0
+    steps: int = 0  # optimisation steps this stream's frames completed
 
 
 @dataclass(frozen=True)
@@ -49,15 +62,21 @@ class OnlineLearner:
     pretrained : the state every reset returns to
     config : LearnerConfig
     device : where the model runs
+    precision : "fp32" or "bf16", what the CNN computes in (:func:`shared.models.autocast`)
+    train_threads : torch threads for optimisation steps (0: those of the process). A tracker
+        that waits for the learner leaves its core idle while the learner trains, so steps may
+        use more threads than describing does; a fixed count keeps results repeatable.
     learn : False observes and mines but never steps (for measurements)
     """
 
     def __init__(self, arch: str, pretrained: Mapping[str, np.ndarray],
                  config: LearnerConfig | None = None, device: torch.device | str = "cpu",
-                 learn: bool = True) -> None:
+                 learn: bool = True, precision: str = "fp32", train_threads: int = 0) -> None:
         self.arch = arch
         self.config = config or LearnerConfig()
         self.device = torch.device(device)
+        self.precision = precision
+        self.train_threads = train_threads
         self.learn = learn
         self._pretrained = {k: np.array(v, dtype=np.float32, copy=True)
                             for k, v in pretrained.items()}
@@ -100,7 +119,7 @@ class OnlineLearner:
         if len(patches) == 0:
             return np.zeros((0, arch_spec(self.arch).dim), dtype=np.float32)
         self.model.eval()
-        return describe(self.model, patches, self.device)
+        return describe(self.model, patches, self.device, precision=self.precision)
 
     def observe(self, stream: str, frame: int, patches: np.ndarray) -> StepReport:
         """Take in one frame of one stream; maybe take an optimisation step.
@@ -119,7 +138,9 @@ class OnlineLearner:
             st.buffers = []
             return StepReport(0, False)
         self.model.eval()
-        descriptors = describe(self.model, patches, self.device)
+        t0 = time.perf_counter()
+        descriptors = describe(self.model, patches, self.device, precision=self.precision)
+        st.describe_s += time.perf_counter() - t0
         st.buffers, newest = update_buffers(st.buffers, descriptors, patches, frame,
                                             self.config.buffer_length)
         mined = mine_triplets(st.buffers, newest, descriptors, patches,
@@ -134,17 +155,30 @@ class OnlineLearner:
         while len(self.pending) >= self.config.batch_size:
             batch = self.pending[:self.config.batch_size]
             self.pending = self.pending[self.config.batch_size:]
+            t0 = time.perf_counter()
             loss = self.train_step(batch)
+            st.train_s += time.perf_counter() - t0
+            st.steps += 1
             trained = True
         return StepReport(len(mined), trained, loss)
 
     def train_step(self, batch: list[Triplet]) -> float:
         """One Adam step on the mean cosine triplet loss of ``batch``; returns the loss."""
+        threads = torch.get_num_threads()
+        if self.train_threads:
+            torch.set_num_threads(self.train_threads)
+        try:
+            return self._step(batch)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _step(self, batch: list[Triplet]) -> float:
         self.model.train()
         b = len(batch)
         patches = np.stack([t.anchor for t in batch] + [t.positive for t in batch]
                            + [t.negative for t in batch])
-        emb = embed(self.model, to_input(patches, self.device))
+        with autocast(self.device, self.precision):
+            emb = embed(self.model, to_input(patches, self.device))
         loss = cosine_triplet_loss(emb[:b], emb[b:2 * b], emb[2 * b:], self.config.margin)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

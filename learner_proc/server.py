@@ -287,7 +287,10 @@ class LearnerServer:
                                       triplets=st.triplets, batches=len(losses),
                                       model_version=self.learner.version, losses=losses))
         self.log(f"{s.hello.stream}/{msg.seq}: {st.frames} frames, {st.triplets} triplets, "
-                 f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}")
+                 f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}; "
+                 f"describe {1000 * st.describe_s / max(st.frames, 1):.1f} ms/frame, "
+                 f"train {1000 * st.train_s / max(st.steps, 1):.0f} ms/step "
+                 f"({st.describe_s + st.train_s:.1f} s busy)")
         s.seq = None
         self.learner.start_sequence(s.hello.stream)
 

@@ -16,15 +16,19 @@ _ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp
               "amx_tile", "amx_bf16", "asimd", "sve")
 
 
-def configure_torch(device: str, threads: int, seed: int) -> torch.device:
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def configure_torch(device: str, threads: int, seed: int, share: bool = True) -> torch.device:
     """Fix threads, seeds and deterministic kernels; returns the device to run on.
 
-    ``threads=0`` takes half the cores (the tracker and the learner share the machine). Results
-    are repeatable for the same thread count on the same machine; a different count may change
-    float sums in the last bits.
+    ``threads=0`` takes half the cores when another process shares the machine (``share``: the
+    tracker and the learner), else all of them. Results are repeatable for the same thread
+    count on the same machine; a different count may change float sums in the last bits.
     """
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    n = threads if threads > 0 else max(1, (os.cpu_count() or 2) // 2)
+    cores = os.cpu_count() or 2
+    n = threads if threads > 0 else max(1, cores // 2 if share else cores)
     torch.set_num_threads(n)
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=False)
@@ -42,6 +46,43 @@ def cpu_flags() -> set[str]:
     except OSError:
         pass
     return set()
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> tuple[str, str]:
+    """The arithmetic the CNNs run in, and why: ``("bf16" | "fp32", reason)``.
+
+    ``auto`` takes bfloat16 autocast where the hardware computes it natively (a CPU with AMX or
+    AVX-512 bf16 units, a GPU that supports it), where it is several times faster and measured
+    equal in tracking quality (README, performance), and exact float32 elsewhere: bfloat16
+    emulated on other CPUs is slower than float32.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    if precision != "auto":
+        return precision, "asked for"
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        native = torch.cuda.is_bf16_supported()
+        return ("bf16", "GPU with bf16") if native else ("fp32", "GPU without bf16")
+    units = cpu_bf16_units()
+    if units:
+        return "bf16", f"CPU has {' and '.join(units)} units"
+    return "fp32", "CPU has no bf16 units oneDNN may use"
+
+
+def cpu_bf16_units() -> list[str]:
+    """The CPU's native bfloat16 units that oneDNN may use: none where ``ONEDNN_MAX_CPU_ISA``
+    caps it below them, where bfloat16 would only be emulated."""
+    probes = (("AMX", "_is_amx_tile_supported"), ("AVX-512 bf16", "_is_avx512_bf16_supported"))
+    units = [name for name, probe in probes if getattr(torch.cpu, probe, lambda: False)()]
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").upper()
+    if cap and cap != "ALL" and not any(u in cap for u in ("BF16", "AMX")):
+        return []
+    try:
+        usable = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    except (AttributeError, RuntimeError):
+        usable = True
+    return units if usable else []
 
 
 def float_platform(device: torch.device | str = "cpu") -> dict[str, str]:

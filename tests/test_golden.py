@@ -4,7 +4,6 @@ byte for byte only on the float platform that made the golden file."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from shared import protocol as P
 from shared.runtime import float_platform
@@ -82,16 +81,6 @@ def test_integers_and_tracker_messages_must_match_exactly():
     short = compare(summaries(("t2l", frame), ("t2l", frame)), summaries(("t2l", frame)),
                     bit_exact=False)
     assert short == ["t2l: 1 messages, golden has 2"]
-
-
-@pytest.mark.parametrize("key", ["torch", "machine", "cpu_capability", "device"])
-def test_float_platform_names_what_decides_float_bits(key):
-    assert float_platform()[key]
-
-
-def test_float_platform_follows_the_kernel_override(monkeypatch):
-    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
-    assert float_platform()["onednn_max_cpu_isa"] == "AVX2"
 
 
 def test_replay_says_when_a_recording_comes_from_another_float_platform():

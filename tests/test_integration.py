@@ -40,8 +40,9 @@ def env() -> dict:
     return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
 
 
-def launch(*args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--threads", "1", *args],
+def launch(*args: str, check: bool = True, timeout: float = 600,
+           threads: tuple[str, ...] = ("--threads", "1")) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), *threads, *args],
                           env=env(), capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"launch.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
@@ -56,7 +57,9 @@ def seq_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def recorded_run(seq_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run1")
-    launch("--seq", str(seq_dir), "--out", str(out), "--record", str(out / "run.rec"))
+    # float32: the golden file is compared on any CPU, and bfloat16 is taken only on some.
+    launch("--seq", str(seq_dir), "--out", str(out), "--record", str(out / "run.rec"),
+           "--precision", "fp32")
     return out
 
 
@@ -98,10 +101,23 @@ def test_recording_holds_published_weights(recorded_run):
 
 
 def test_two_deterministic_runs_are_byte_identical(recorded_run, seq_dir, tmp_path):
-    launch("--seq", str(seq_dir), "--out", str(tmp_path))
+    launch("--seq", str(seq_dir), "--out", str(tmp_path), "--precision", "fp32")
     name = f"{SEQ_ARGS['name']}.txt"
     assert (tmp_path / name).read_bytes() == (recorded_run / name).read_bytes()
     assert run_json(tmp_path)["swaps"] == run_json(recorded_run)["swaps"]
+
+
+def test_default_precision_runs_are_byte_identical(seq_dir, tmp_path):
+    """The default path (bfloat16 where the CPU has bf16 units, training steps on every core)
+    is deterministic too."""
+    for out in ("a", "b"):
+        launch("--seq", str(seq_dir), "--out", str(tmp_path / out), "--max-frames", "32",
+               threads=())
+    name = f"{SEQ_ARGS['name']}.txt"
+    assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    a, b = run_json(tmp_path / "a"), run_json(tmp_path / "b")
+    assert a["swaps"] == b["swaps"] and a["learner"] == b["learner"]
+    assert a["precision"] == b["precision"] and a["learner"]["batches"] >= 1
 
 
 def test_replay_reproduces_every_digest_and_the_results(recorded_run):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from shared.archs import ARCHS
 from shared.config import TrackerConfig
-from shared.runtime import configure_torch, float_platform
+from shared.runtime import PRECISIONS, configure_torch, float_platform, resolve_precision
 
 
 def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> None:
@@ -41,7 +41,12 @@ def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> N
                    help="pretrained weights to start from: .npz of torchvision 'features' "
                         "tensors or a torchvision .pth; default: ImageNet, fetched and cached")
     p.add_argument("--threads", type=int, default=0,
-                   help="torch threads per process (default 0: half the cores)")
+                   help="torch threads per process (default 0: half the cores with a learner, "
+                        "all of them without)")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="what the CNNs compute in: auto (default) takes bfloat16 where the "
+                        "hardware has bf16 units (AMX, AVX-512 bf16, a recent GPU), float32 "
+                        "elsewhere; fp32 is exact everywhere")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -77,7 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     # SIGTERM unwinds like an exception, so the rows tracked so far reach <name>.partial.txt.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    device = configure_torch(args.device, args.threads, args.seed)
+    device = configure_torch(args.device, args.threads, args.seed, share=bool(args.endpoint))
+    precision, why = resolve_precision(args.precision, device)
+    from torch import get_num_threads as torch_threads
+
     from shared import protocol as P
     from shared.archs import arch_spec
     from shared.weights import WeightsError, load_pretrained
@@ -95,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     except (MotFormatError, WeightsError) as exc:
         log(f"error: {exc}")
         return 2
-    describer = HotSwapDescriber(args.model, state, device)
+    log(f"precision: {precision} ({why}), device {device}, {torch_threads()} torch threads")
+    describer = HotSwapDescriber(args.model, state, device, precision)
     spec = arch_spec(args.model)
     link = recorder = None
     if args.endpoint:

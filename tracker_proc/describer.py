@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from shared.digest import state_digest
-from shared.models import build_model, describe, load_state
+from shared.models import build_model, describe, for_inference, load_state
 
 
 class HotSwapDescriber:
@@ -22,21 +22,24 @@ class HotSwapDescriber:
         Learner model version of the active weights (0: pretrained, as loaded).
     digest : str
         :func:`shared.digest.state_digest` of the active weights.
+    precision : str
+        ``"fp32"`` or ``"bf16"`` (:func:`shared.models.autocast`).
     """
 
     def __init__(self, arch: str, pretrained: Mapping[str, np.ndarray],
-                 device: torch.device | str = "cpu") -> None:
+                 device: torch.device | str = "cpu", precision: str = "fp32") -> None:
         self.arch = arch
         self.device = torch.device(device)
+        self.precision = precision
         self._pretrained = dict(pretrained)
         self._pretrained_digest = state_digest(self._pretrained)
-        self.active = build_model(arch, pretrained).to(self.device).eval()
-        self.spare = build_model(arch, pretrained).to(self.device).eval()
+        self.active = for_inference(build_model(arch, pretrained).to(self.device), precision)
+        self.spare = for_inference(build_model(arch, pretrained).to(self.device), precision)
         self.version = 0
         self.digest = self._pretrained_digest
 
     def describe(self, patches: np.ndarray) -> np.ndarray:
-        return describe(self.active, patches, self.device)
+        return describe(self.active, patches, self.device, precision=self.precision)
 
     def swap(self, tensors: Mapping[str, np.ndarray], version: int, digest: str) -> bool:
         """Make ``tensors`` the active weights; returns False when they already are."""

@@ -36,6 +36,7 @@ class SequenceReport:
     sent: int = 0
     dropped: int = 0
     learner: dict | None = None  # the learner's seq_done summary
+    precision: str = "fp32"  # what the tracker's CNN computed in
     # Timing, machine-dependent (never compared between runs): mean milliseconds per frame of
     # each stage, frame-time percentiles, milliseconds to install each swap (load the weights,
     # re-describe the live tracks), from weights taken in to weights in use, bytes sent.
@@ -61,7 +62,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     patch_size = arch_spec(describer.arch).patch_size
     tracker = Tracker(config)
-    report = SequenceReport(sequence=seq.name)
+    report = SequenceReport(sequence=seq.name, precision=describer.precision)
     if describer.reset():
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
     if link:
@@ -108,14 +109,15 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     except BaseException:
         write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
         raise
-    report.seconds = time.perf_counter() - start
-    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
     if link:
         done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
         report.wire_bytes = link.stats.bytes_sent - bytes0
         report.swap_delay_ms = [round(d, 3) for d in link.stats.swap_delays_ms[delays0:]]
+    # Until the learner's summary: in deterministic mode it has the last ``lag`` frames to go.
+    report.seconds = time.perf_counter() - start
+    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
     timing = watch.summary()
     report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
     rows = tracker.results()

@@ -1,0 +1,332 @@
+"""Speed of every mode, side by side, on one sequence (a benchmark, not a test).
+
+    .venv/bin/python benchmarks/speed.py [--seq DIR] [--repeats 3] [--max-frames N]
+                                         [--json FILE] [--no-quality]
+
+Default sequence: ``../shared/data/PETS09-S2L1``, or a generated one when that is absent. Runs,
+interleaved and repeated (this machine's speed drifts by up to 30% from minute to minute, so
+only medians of interleaved runs compare):
+
+- ``sequential``: the baseline, one process doing the same work in a plain loop (read, crop,
+  learn from the frame, swap in the newest weights, describe, associate), with every core;
+- ``no-learning``, ``deterministic``, ``async``: ``launch.py`` in those modes;
+- ``async-stopped``: async mode with the learner SIGSTOPped once connected.
+
+Then, once: the CNN's patches/s and the time of one optimisation step, in float32 and in the
+precision ``auto`` picks, on one thread; with ``--quality`` (default) the exact float32 runs
+that the default path's MOTA and IDF1 are compared with. Prints one table and the machine's
+CPU; ``--json`` writes every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "PETS09-S2L1"
+MODES = ("sequential", "no-learning", "deterministic", "async", "async-stopped")
+_LEARNER_LINE = re.compile(r"(\d+) batches, .*describe ([\d.]+) ms/frame, train (\d+) ms/step "
+                           r"\(([\d.]+) s busy\)")
+
+
+def env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+    return platform.processor() or platform.machine()
+
+
+# --------------------------------------------------------------------------------------------
+# Workers: run in a subprocess of their own (``--worker``), print one JSON line
+
+
+def worker_cnn(precision: str) -> dict:
+    """Patches/s of describing a frame-sized batch and seconds per optimisation step."""
+    import numpy as np
+
+    from learner_proc.learner import OnlineLearner
+    from learner_proc.triplets import Triplet
+    from shared.models import build_model, describe, for_inference
+    from shared.runtime import configure_torch
+    from shared.weights import load_pretrained
+
+    configure_torch("cpu", 1, 0)
+    state = load_pretrained("alexnet3", log=lambda _m: None)
+    patches = np.random.default_rng(0).integers(0, 256, (8, 227, 227, 3), dtype=np.uint8)
+    model = for_inference(build_model("alexnet3", state), precision)
+    describe(model, patches, precision=precision)
+    t0, n = time.perf_counter(), 0
+    while time.perf_counter() - t0 < 5:
+        describe(model, patches, precision=precision)
+        n += len(patches)
+    per_s = n / (time.perf_counter() - t0)
+    learner = OnlineLearner("alexnet3", state, precision=precision)
+    big = np.random.default_rng(1).integers(0, 256, (60, 227, 227, 3), dtype=np.uint8)
+    batch = [Triplet(big[i], big[20 + i], big[40 + i]) for i in range(20)]
+    learner.train_step(batch)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        learner.train_step(batch)
+    return {"precision": precision, "patches_per_s": per_s,
+            "step_s": (time.perf_counter() - t0) / 3}
+
+
+def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> dict:
+    """The baseline: the whole method in one plain loop, weights swapped in as soon as made."""
+    import numpy as np
+
+    from learner_proc.learner import OnlineLearner
+    from shared.config import LearnerConfig, TrackerConfig
+    from shared.digest import state_digest
+    from shared.runtime import configure_torch, resolve_precision
+    from shared.weights import load_pretrained
+    from tracker_proc.describer import HotSwapDescriber
+    from tracker_proc.metrics import evaluate
+    from tracker_proc.motio import load_sequence, read_mot_file, write_results
+    from tracker_proc.patches import crop_patches
+    from tracker_proc.tracker import Tracker
+
+    device = configure_torch("auto", 0, 0, share=False)  # alone on the machine: every core
+    precision, _ = resolve_precision(precision, device)
+    seq = load_sequence(seq_dir)
+    state = load_pretrained("alexnet3", log=lambda _m: None)
+    describer = HotSwapDescriber("alexnet3", state, device, precision)
+    learner = OnlineLearner("alexnet3", state, LearnerConfig(), device, precision=precision)
+    tracker = Tracker(TrackerConfig())
+    n = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
+    t0 = time.perf_counter()
+    for frame in range(1, n + 1):
+        dets = seq.frame_detections(frame)
+        patches, kept = crop_patches(seq.read_frame(frame), dets, 227)
+        boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
+        learner.observe("seq", frame, patches)
+        if learner.version != describer.version:
+            weights = learner.state()
+            if describer.swap(weights, learner.version, state_digest(weights)):
+                tracker.redescribe(describer.describe)
+        tracker.update(frame, boxes, describer.describe(patches), patches)
+    seconds = time.perf_counter() - t0
+    out: dict = {"fps": n / seconds, "frames": n, "steps": learner.batches,
+                 "precision": precision}
+    if seq.gt_path is not None:
+        gt = read_mot_file(seq.gt_path)
+        with tempfile.TemporaryDirectory() as tmp:
+            write_results(Path(tmp) / "res.txt", tracker.results())
+            out["metrics"] = evaluate(gt[gt[:, 0] <= n], read_mot_file(Path(tmp) / "res.txt"))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Runs
+
+
+def _worker(*args: str) -> dict:
+    proc = subprocess.run([sys.executable, __file__, "--worker", *args], env=env(),
+                          capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _summary(out: Path, name: str, log: str = "") -> dict:
+    rep = json.loads((out / f"{name}.run.json").read_text())
+    m = _LEARNER_LINE.search(log)
+    if m:
+        rep["learner_timing"] = {"steps": int(m[1]), "describe_ms": float(m[2]),
+                                 "step_ms": float(m[3]), "busy_s": float(m[4])}
+    return rep
+
+
+def run_launch(seq: Path, out: Path, frames: list[str], *flags: str) -> dict:
+    proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--seq", str(seq), "--out",
+                           str(out), *frames, *flags], env=env(), capture_output=True,
+                          text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"launch.py {' '.join(flags)} failed:\n{proc.stderr[-2000:]}")
+    return _summary(out, seq.name, proc.stderr)
+
+
+def run_async_stopped(seq: Path, out: Path, frames: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        endpoint = f"ipc://{tmp}/l.sock"
+        learner = subprocess.Popen([sys.executable, "-m", "learner_proc", "--endpoint",
+                                    endpoint], env=env(), stderr=subprocess.PIPE, text=True)
+        try:
+            tracker = subprocess.Popen([sys.executable, "-m", "tracker_proc", "--seq", str(seq),
+                                        "--out", str(out), "--endpoint", endpoint, "--mode",
+                                        "async", *frames], env=env(),
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for line in learner.stderr:
+                if "connected" in line:
+                    break
+            learner.send_signal(signal.SIGSTOP)
+            tracker.wait()
+        finally:
+            learner.kill()
+            learner.wait()
+    return _summary(out, seq.name)
+
+
+def run_mode(mode: str, seq: Path, out: Path, max_frames: int | None) -> dict:
+    frames = ["--max-frames", str(max_frames)] if max_frames else []
+    if mode == "sequential":
+        return _worker("sequential", str(seq), str(max_frames or 0), "auto")
+    if mode == "async-stopped":
+        return run_async_stopped(seq, out, frames)
+    flags = {"no-learning": ["--no-learning"], "deterministic": [],
+             "async": ["--mode", "async"]}[mode]
+    return run_launch(seq, out, frames, *flags)
+
+
+# --------------------------------------------------------------------------------------------
+# The table
+
+
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    values = sorted(values)
+    return values[min(len(values) - 1, round(q / 100 * (len(values) - 1)))]
+
+
+def _row(mode: str, reps: list[dict]) -> str:
+    fps = [r["fps"] for r in reps]
+    last = reps[-1]
+    st, learner = last.get("stage_ms", {}), last.get("learner") or {}
+    swaps = [x for r in reps for x in r.get("swap_ms", [])]
+    delays = [x for r in reps for x in r.get("swap_delay_ms", [])]
+    kb = last.get("wire_bytes", 0) / max(last.get("frames", 1), 1) / 1024
+    m = last.get("metrics") or {}
+    cells = [mode, f"{_median(fps):.1f} ({min(fps):.1f}–{max(fps):.1f})"]
+    cells += [f"{st[s]:.1f}" if s in st else "–" for s in STAGES]
+    steps = last.get("steps", learner.get("batches", last.get("learner_timing", {}).get("steps")))
+    cells += ["–" if steps is None else str(steps),
+              str(learner["triplets"] - 20 * learner["batches"]) if learner else "–",
+              f"{_pct(swaps, 50):.1f} / {_pct(swaps, 99):.1f}" if swaps else "–",
+              f"{_pct(delays, 99):.1f}" if delays else "–",
+              f"{kb:.0f}" if kb else "–",
+              f"{m['MOTA']:.1f}" if m else "–", f"{m['IDF1']:.1f}" if m else "–"]
+    return "| " + " | ".join(cells) + " |"
+
+
+STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "swap")
+
+
+def table(runs: dict[str, list[dict]]) -> str:
+    """One row per mode: medians of frames/s, the last run's stage milliseconds per frame."""
+    head = ["mode", "frames/s median (min–max)", *(f"{s} ms" for s in STAGES), "learner steps",
+            "triplet backlog", "swap ms p50 / p99", "taken in → in use ms p99", "kB/frame sent",
+            "MOTA", "IDF1"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    return "\n".join(lines + [_row(mode, reps) for mode, reps in runs.items()])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seq", type=Path, default=None,
+                   help="sequence folder (default: PETS09-S2L1 from ../shared/data, else a "
+                        "generated one)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    p.add_argument("--no-quality", action="store_true",
+                   help="skip the exact float32 runs the default path's quality is compared with")
+    p.add_argument("--json", type=Path, help="write every figure here")
+    p.add_argument("--out", type=Path, default=ROOT / "out" / "speed")
+    p.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        kind, *rest = args.worker
+        if kind == "cnn":
+            result = worker_cnn(rest[0])
+        else:
+            result = worker_sequential(rest[0], int(rest[1]) or None, rest[2])
+        print(json.dumps(result))
+        return 0
+
+    seq = args.seq or DEFAULT_SEQ
+    if not (seq / "det" / "det.txt").is_file():
+        from tools.synth import make_sequence
+        seq = make_sequence(args.out / "data", name="SYNTH-SPEED", num_frames=300,
+                            num_objects=6, seed=0)
+    from shared.runtime import cpu_bf16_units, resolve_precision
+
+    precision, why = resolve_precision("auto", "cpu")
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores, bf16 units: "
+          f"{', '.join(cpu_bf16_units()) or 'none'}; default path: {precision} ({why})")
+    print(f"sequence: {seq}, {args.repeats} interleaved repeats of {', '.join(args.modes)}")
+    runs: dict[str, list[dict]] = {m: [] for m in args.modes}
+    for r in range(args.repeats):
+        for mode in args.modes:
+            t0 = time.perf_counter()
+            rep = run_mode(mode, seq, args.out / mode, args.max_frames)
+            runs[mode].append(rep)
+            print(f"  round {r + 1} {mode}: {rep['fps']:.2f} frames/s "
+                  f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
+    cnn = {p: _worker("cnn", p) for p in dict.fromkeys(["fp32", precision])}
+    quality = {}
+    if not args.no_quality and precision != "fp32":
+        frames = ["--max-frames", str(args.max_frames)] if args.max_frames else []
+        for mode, flags in (("no-learning", ["--no-learning"]), ("deterministic", [])):
+            rep = run_launch(seq, args.out / f"{mode}-fp32", frames, *flags, "--precision",
+                             "fp32")
+            quality[mode] = rep
+            runs[f"{mode} (fp32, once)"] = [rep]
+
+    print()
+    print(table(runs))
+    print()
+    print("| CNN on one thread | patches/s (frames of 8) | one step of 60 patches, s |")
+    print("|---|---|---|")
+    for name, c in cnn.items():
+        print(f"| {name} | {c['patches_per_s']:.0f} | {c['step_s']:.2f} |")
+    print()
+    det = runs.get("deterministic")
+    if det:
+        t = det[-1].get("learner_timing")
+        if t:
+            wall = det[-1]["seconds"]
+            print(f"deterministic: the learner was busy {t['busy_s']:.0f} s of the tracker's "
+                  f"{wall:.0f} s ({100 * t['busy_s'] / wall:.0f}%): describe "
+                  f"{t['describe_ms']:.1f} ms/frame, train {t['step_ms']:.0f} ms/step; "
+                  f"its own ceiling is {det[-1]['frames'] / t['busy_s']:.1f} frames/s")
+        if runs.get("sequential"):
+            ratio = _median([r["fps"] for r in det]) / _median([r["fps"] for r in
+                                                                 runs["sequential"]])
+            print(f"deterministic / sequential: {ratio:.2f}x")
+    for mode, rep in quality.items():
+        fast = (runs.get(mode) or [None])[-1]
+        if fast and fast.get("metrics") and rep.get("metrics"):
+            d_mota = fast["metrics"]["MOTA"] - rep["metrics"]["MOTA"]
+            d_idf1 = fast["metrics"]["IDF1"] - rep["metrics"]["IDF1"]
+            print(f"{mode}: {precision} minus exact fp32: MOTA {d_mota:+.2f}, IDF1 {d_idf1:+.2f}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"cpu": cpu_model(), "precision": precision,
+                                         "runs": runs, "cnn": cnn}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
