@@ -31,5 +31,5 @@ def test_a_stage_that_raises_is_still_timed():
             raise OSError("unreadable")
     except OSError:
         pass
-    assert "decode" in watch.seconds
+    assert "decode" in watch.seconds and watch.last == watch.seconds["decode"]
     assert Stopwatch().summary()["frame_ms"]["max"] == 0.0

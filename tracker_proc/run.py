@@ -92,13 +92,15 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                 with watch("learner_wait"):  # deterministic: the ack of frame - lag
                     weights = link.weights_due(frame)
                 if weights is not None:
-                    t0 = time.perf_counter()
                     with watch("swap"):
-                        if describer.swap(weights.tensors, weights.version, weights.digest):
+                        swapped = describer.swap(weights.tensors, weights.version,
+                                                 weights.digest)
+                        if swapped:
                             tracker.redescribe(describer.describe)
-                            report.swaps.append({"frame": frame, "version": weights.version,
-                                                 "digest": weights.digest})
-                            report.swap_ms.append(round(1000 * (time.perf_counter() - t0), 3))
+                    if swapped:
+                        report.swaps.append({"frame": frame, "version": weights.version,
+                                             "digest": weights.digest})
+                        report.swap_ms.append(round(1000 * watch.last, 3))
                     link.applied(describer.version)
             with watch("describe"):
                 descriptors = describer.describe(patches)
@@ -109,15 +111,15 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     except BaseException:
         write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
         raise
+    # The tracker's own throughput: the learner's summary may take a moment more.
+    report.seconds = time.perf_counter() - start
+    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
     if link:
         done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
         report.wire_bytes = link.stats.bytes_sent - bytes0
         report.swap_delay_ms = [round(d, 3) for d in link.stats.swap_delays_ms[delays0:]]
-    # Until the learner's summary: in deterministic mode it has the last ``lag`` frames to go.
-    report.seconds = time.perf_counter() - start
-    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
     timing = watch.summary()
     report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
     rows = tracker.results()

@@ -13,11 +13,13 @@ import numpy as np
 class Stopwatch:
     """Adds up the wall time spent in each named stage, and keeps every frame's total.
 
-    ``with watch("describe"): ...`` times one stage; :meth:`lap` closes a frame.
+    ``with watch("describe"): ...`` times one stage (``last`` then holds its seconds);
+    :meth:`lap` closes a frame.
     """
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
+        self.last = 0.0
         self.frame_ms: list[float] = []
         self._frame_start = time.perf_counter()
 
@@ -27,7 +29,8 @@ class Stopwatch:
         try:
             yield
         finally:
-            self.seconds[stage] += time.perf_counter() - t0
+            self.last = time.perf_counter() - t0
+            self.seconds[stage] += self.last
 
     def lap(self) -> None:
         """End the current frame here and start the next."""
