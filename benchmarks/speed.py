@@ -35,6 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "PETS09-S2L1"
+_LEARNER_STOPPED = re.compile(r"stopped: version \d+, (\d+) batches")
 MODES = ("sequential", "no-learning", "deterministic", "async", "async-stopped")
 _LEARNER_LINE = re.compile(r"(\d+) batches, .*describe ([\d.]+) ms/frame, train (\d+) ms/step "
                            r"\(([\d.]+) s busy\)")
@@ -147,6 +148,9 @@ def _worker(*args: str) -> dict:
 
 def _summary(out: Path, name: str, log: str = "") -> dict:
     rep = json.loads((out / f"{name}.run.json").read_text())
+    stopped = _LEARNER_STOPPED.search(log)
+    if stopped:  # async: the seq_end may have been dropped, the learner's last word counts
+        rep["learner_steps"] = int(stopped[1])
     m = _LEARNER_LINE.search(log)
     if m:
         rep["learner_timing"] = {"steps": int(m[1]), "describe_ms": float(m[2]),
@@ -218,25 +222,30 @@ def _row(mode: str, reps: list[dict]) -> str:
     delays = [x for r in reps for x in r.get("swap_delay_ms", [])]
     kb = last.get("wire_bytes", 0) / max(last.get("frames", 1), 1) / 1024
     m = last.get("metrics") or {}
+    frame = last.get("frame_ms", {})
     cells = [mode, f"{_median(fps):.1f} ({min(fps):.1f}–{max(fps):.1f})"]
     cells += [f"{st[s]:.1f}" if s in st else "–" for s in STAGES]
-    steps = last.get("steps", learner.get("batches", last.get("learner_timing", {}).get("steps")))
+    steps = last.get("steps", learner.get("batches", last.get("learner_steps")))
     cells += ["–" if steps is None else str(steps),
               str(learner["triplets"] - 20 * learner["batches"]) if learner else "–",
               f"{_pct(swaps, 50):.1f} / {_pct(swaps, 99):.1f}" if swaps else "–",
               f"{_pct(delays, 99):.1f}" if delays else "–",
+              f"{frame['marked_p50']:.0f} / {frame['unmarked_p50']:.0f}"
+              if "marked_p50" in frame and "unmarked_p50" in frame else "–",
               f"{kb:.0f}" if kb else "–",
               f"{m['MOTA']:.1f}" if m else "–", f"{m['IDF1']:.1f}" if m else "–"]
     return "| " + " | ".join(cells) + " |"
 
 
-STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "swap")
+STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "swap",
+          "redescribe")
 
 
 def table(runs: dict[str, list[dict]]) -> str:
     """One row per mode: medians of frames/s, the last run's stage milliseconds per frame."""
     head = ["mode", "frames/s median (min–max)", *(f"{s} ms" for s in STAGES), "learner steps",
-            "triplet backlog", "swap ms p50 / p99", "taken in → in use ms p99", "kB/frame sent",
+            "triplet backlog", "swap ms p50 / p99", "taken in → in use ms p99",
+            "frame's own ms p50, swap / other", "kB/frame sent",
             "MOTA", "IDF1"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     return "\n".join(lines + [_row(mode, reps) for mode, reps in runs.items()])

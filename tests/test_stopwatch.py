@@ -14,7 +14,7 @@ def test_stages_add_up_per_frame_and_frames_are_lapped():
             time.sleep(0.004)
         with watch("associate"):
             pass
-        watch.lap()
+        watch.lap(marked=len(watch.frame_ms) == 2)
     summary = watch.summary()
     assert set(summary["stage_ms"]) == {"describe", "associate"}
     assert 4 <= summary["stage_ms"]["describe"] < 50
@@ -22,6 +22,19 @@ def test_stages_add_up_per_frame_and_frames_are_lapped():
     frames = summary["frame_ms"]
     assert len(watch.frame_ms) == 4 and frames["p50"] >= 4
     assert frames["p50"] <= frames["p90"] <= frames["p99"] <= frames["max"]
+    assert watch.marked == [2] and frames["marked_p50"] == round(watch.frame_ms[2], 3)
+    assert "unmarked_p50" in frames
+
+
+def test_waits_are_left_out_of_a_frames_own_time():
+    watch = Stopwatch(waits=("learner_wait",))
+    with watch("learner_wait"):
+        time.sleep(0.05)
+    with watch("describe"):
+        time.sleep(0.002)
+    watch.lap()
+    assert watch.seconds["learner_wait"] >= 0.05
+    assert 2 <= watch.frame_ms[0] < 40
 
 
 def test_a_stage_that_raises_is_still_timed():

@@ -38,8 +38,10 @@ class SequenceReport:
     learner: dict | None = None  # the learner's seq_done summary
     precision: str = "fp32"  # what the tracker's CNN computed in
     # Timing, machine-dependent (never compared between runs): mean milliseconds per frame of
-    # each stage, frame-time percentiles, milliseconds to install each swap (load the weights,
-    # re-describe the live tracks), from weights taken in to weights in use, bytes sent.
+    # each stage; percentiles of each frame's own time (waits for the learner left out), with
+    # the median of frames that swapped weights ("marked") against the rest; milliseconds to
+    # put each swap's weights in use (the live tracks are then re-described: "redescribe");
+    # from weights taken in to weights in use; bytes sent.
     stage_ms: dict[str, float] = field(default_factory=dict)
     frame_ms: dict[str, float] = field(default_factory=dict)
     swap_ms: list[float] = field(default_factory=list)
@@ -71,7 +73,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         sent0, dropped0 = link.stats.sent, link.stats.dropped
         bytes0, delays0 = link.stats.bytes_sent, len(link.stats.swap_delays_ms)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
-    watch = Stopwatch()
+    watch = Stopwatch(waits=("learner_wait",))
     start = time.perf_counter()
     try:
         # disable=None: a bar on a terminal, silence in logs and pipes.
@@ -86,28 +88,29 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
             report.detections += len(dets)
             report.empty_boxes += len(dets) - len(kept)
+            swapped = False
             if link:
                 with watch("wire"):
                     link.send_frame(frame, boxes, patches)
                 with watch("learner_wait"):  # deterministic: the ack of frame - lag
                     weights = link.weights_due(frame)
                 if weights is not None:
-                    with watch("swap"):
+                    with watch("swap"):  # the new weights in use: loaded into the spare, exchanged
                         swapped = describer.swap(weights.tensors, weights.version,
                                                  weights.digest)
-                        if swapped:
-                            tracker.redescribe(describer.describe)
+                    link.applied(describer.version)
                     if swapped:
+                        report.swap_ms.append(round(1000 * watch.last, 3))
                         report.swaps.append({"frame": frame, "version": weights.version,
                                              "digest": weights.digest})
-                        report.swap_ms.append(round(1000 * watch.last, 3))
-                    link.applied(describer.version)
+                        with watch("redescribe"):
+                            tracker.redescribe(describer.describe)
             with watch("describe"):
                 descriptors = describer.describe(patches)
             with watch("associate"):
                 tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame
-            watch.lap()
+            watch.lap(marked=swapped)
     except BaseException:
         write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
         raise
