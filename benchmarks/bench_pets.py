@@ -22,12 +22,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from speed import run_async_stopped  # this folder is on sys.path when a script here runs
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "PETS09-S2L1"
@@ -65,28 +65,6 @@ def run_no_learning(seq: Path, out: Path, max_frames: int) -> dict:
     subprocess.run([sys.executable, "-m", "tracker_proc", "--seq", str(seq), "--out", str(out),
                     "--max-frames", str(max_frames)], env=env(), check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return report(out, seq.name)
-
-
-def run_async_stopped(seq: Path, out: Path, max_frames: int | None = None) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        endpoint = f"ipc://{tmp}/l.sock"
-        learner = subprocess.Popen([sys.executable, "-m", "learner_proc", "--endpoint",
-                                    endpoint], env=env(), stderr=subprocess.PIPE, text=True)
-        try:
-            frames = ["--max-frames", str(max_frames)] if max_frames else []
-            tracker = subprocess.Popen([sys.executable, "-m", "tracker_proc", "--seq", str(seq),
-                                        "--out", str(out), "--endpoint", endpoint, "--mode",
-                                        "async", *frames], env=env(),
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            for line in learner.stderr:
-                if "connected" in line:
-                    break
-            learner.send_signal(signal.SIGSTOP)
-            tracker.wait()
-        finally:
-            learner.kill()
-            learner.wait()
     return report(out, seq.name)
 
 
@@ -131,7 +109,8 @@ def main() -> int:
     if "async-stopped" in todo:
         n = 400
         pairs = [(run_no_learning(args.seq, args.out / "alt-no-learning", n)["fps"],
-                  run_async_stopped(args.seq, args.out / "async-stopped", n))
+                  run_async_stopped(args.seq, args.out / "async-stopped",
+                                    ["--max-frames", str(n)]))
                  for _ in range(3)]
         base = sorted(p[0] for p in pairs)[1]
         stopped = sorted(p[1]["fps"] for p in pairs)[1]
