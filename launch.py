@@ -114,23 +114,19 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _supervise(tracker: subprocess.Popen, learner: subprocess.Popen) -> int:
-    """Wait for the tracker; if the learner dies first, stop the tracker at once rather than
-    letting it wait out its timeout (its partial results are kept)."""
+    """Wait for the tracker. A learner that dies first costs the sequence nothing: the tracker
+    sees its connection close and goes on with the weights it uses, without learning."""
+    told = False
     while True:
         try:
             return tracker.wait(timeout=0.5)
         except subprocess.TimeoutExpired:
             pass
         code = learner.poll()
-        if code is not None and code != 0:
-            print(f"[launch] error: the learner exited with status {code}; stopping the tracker",
-                  file=sys.stderr)
-            tracker.terminate()  # SIGTERM: the tracker writes its partial results
-            try:
-                tracker.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                tracker.kill()
-            return 3
+        if code is not None and code != 0 and not told:
+            print(f"[launch] the learner exited with status {code}; the tracker goes on "
+                  "without learning", file=sys.stderr)
+            told = True
 
 
 def _stop(proc: subprocess.Popen, graceful: bool) -> None:

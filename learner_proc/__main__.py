@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 from shared.archs import ARCHS
@@ -30,6 +31,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
     p.add_argument("--stream-timeout", type=float, default=600.0,
                    help="seconds of silence after which a stream is dropped")
+    # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal when any
+    # stream's frame K arrives, before it is observed.
+    p.add_argument("--fault-at-frame", default="", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
 
@@ -52,10 +56,24 @@ def main(argv: list[str] | None = None) -> int:
                            random_negatives=args.random_negatives, seed=args.seed)
     learner = OnlineLearner(args.model, state, config, device, precision=precision,
                             train_threads=args.train_threads)
+    if args.fault_at_frame:
+        _inject_fault(learner, args.fault_at_frame)
     server = LearnerServer(learner, args.endpoint, once=args.once,
                            stream_timeout=args.stream_timeout)
     server.serve()
     return 0
+
+
+def _inject_fault(learner, spec: str) -> None:
+    frame, name = spec.split(":")
+    observe, sig = learner.observe, getattr(signal, f"SIG{name}")
+
+    def faulty(stream: str, at: int, patches):
+        if at == int(frame):
+            os.kill(os.getpid(), sig)
+        return observe(stream, at, patches)
+
+    learner.observe = faulty
 
 
 if __name__ == "__main__":

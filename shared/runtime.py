@@ -52,9 +52,9 @@ def resolve_precision(precision: str, device: torch.device | str) -> tuple[str, 
     """The arithmetic the CNNs run in, and why: ``("bf16" | "fp32", reason)``.
 
     ``auto`` takes bfloat16 autocast where the hardware computes it natively (a CPU with AMX or
-    AVX-512 bf16 units, a GPU that supports it), where it is several times faster and measured
-    equal in tracking quality (README, performance), and exact float32 elsewhere: bfloat16
-    emulated on other CPUs is slower than float32.
+    AVX-512 bf16 units, a GPU that supports it), where it is three times faster with MOTA
+    unchanged on PETS09 (README, performance), and exact float32 elsewhere: bfloat16 emulated
+    on other CPUs is slower than float32.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")

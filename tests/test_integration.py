@@ -284,3 +284,39 @@ def test_folder_of_sequences_runs_in_order_with_a_reset_between(tmp_path):
     assert b["learner"]["frames"] == 32 and len(b["learner"]["losses"]) == b["learner"]["batches"]
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"SEQ-A", "SEQ-B"}
+
+
+@pytest.mark.parametrize("fault", ["KILL", "STOP"])
+def test_tracker_survives_its_learner_at_a_chosen_frame(fault, recorded_run, seq_dir, tmp_path):
+    """A learner killed (or stopped) when frame 25 arrives costs the sequence nothing: the
+    tracker finishes it with the weights it uses, says from which frame learning stopped, and
+    applies exactly the weights an uninterrupted run applies up to the fault."""
+    endpoint = f"ipc://{tmp_path}/l.sock"
+    learner = subprocess.Popen([sys.executable, "-m", "learner_proc", "--endpoint", endpoint,
+                                "--threads", "1", "--precision", "fp32",
+                                "--fault-at-frame", f"25:{fault}"], env=env(),
+                               stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        tracker = subprocess.run(
+            [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--out",
+             str(tmp_path), "--endpoint", endpoint, "--threads", "1", "--precision", "fp32"],
+            env=env(), capture_output=True, text=True, timeout=300)
+        assert tracker.returncode == 0, tracker.stderr
+        assert tracker.stderr.count("learner lost") == 1  # logged once
+        assert time.monotonic() - t0 < 120  # a stall is noticed within the heartbeat timeout
+    finally:
+        learner.kill()
+        learner.wait()
+    report, whole = run_json(tmp_path), run_json(recorded_run)
+    assert report["frames"] == SEQ_ARGS["num_frames"] and report["learner"] is None
+    assert 25 <= report["learning_stopped_at"] <= SEQ_ARGS["num_frames"]
+    assert report["learner_lost"]
+    assert report["sent"] + report["dropped"] == report["frames"] and report["dropped"] > 0
+    # Up to the fault the run is the uninterrupted one: the same swaps, the same rows.
+    assert report["swaps"] == whole["swaps"][:len(report["swaps"])]
+    name = f"{SEQ_ARGS['name']}.txt"
+    rows = [r for r in (tmp_path / name).read_text().splitlines() if int(r.split(",")[0]) < 25]
+    want = [r for r in (recorded_run / name).read_text().splitlines()
+            if int(r.split(",")[0]) < 25]
+    assert rows == want and rows

@@ -99,7 +99,7 @@ def test_link_settings_follow_the_mode_and_the_version_is_told(tmp_path, mode, l
     assert link.model_version == 3
     with pytest.raises(AttributeError):
         link.model_version = 4  # only applied() changes it
-    link.sock.close(0)
+    link.close()
     ctx.term()
     with pytest.raises(ValueError, match="deterministic or async"):
         LearnerLink("ipc://unused", HELLO, mode="fast")

@@ -21,8 +21,8 @@ Tolerances, set from a measurement: forcing AVX2 kernels (``ATEN_CPU_CAPABILITY=
 ONEDNN_MAX_CPU_ISA=AVX2``) on an AVX-512 machine changed the weight updates of the golden run
 (4 Adam steps) by at most 1.0e-3 of their norm and its losses by at most 2.3e-6 relative. The
 tolerances below are 10x and 400x that: loose enough for any CPU's kernels, tight enough that
-a change to the learning arithmetic (the margin, the learning rate by 2% or more, the triplet
-choice) fails.
+a change to the learning arithmetic fails (a learning rate 2% higher fails at the first
+weights message; a change to the triplets changes their counts, which must match exactly).
 """
 
 from __future__ import annotations

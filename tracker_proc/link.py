@@ -28,15 +28,25 @@ from typing import NamedTuple
 
 import numpy as np
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from shared import protocol as P
 
+# A learner that dies closes its connections at once; one that stalls (stopped, hung, its
+# machine gone) stops answering ZMTP heartbeats on the link's second, idle connection (on the
+# data connection a ping could wait behind megabytes of patches), which closes after this long.
+HEARTBEAT_IVL_MS = 1000
+HEARTBEAT_TIMEOUT_MS = 5000
 QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
 HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
 
 
 class LearnerError(RuntimeError):
     """The learner refused a message, went silent, or answered out of protocol."""
+
+
+class LearnerLost(LearnerError):
+    """The connection to the learner closed (it died or stalled); the link is offline."""
 
 
 @dataclass
@@ -48,6 +58,8 @@ class LinkStats:
     fetched: int = 0  # weights asked for with get_weights because they were not pushed to us
     malformed: int = 0  # messages from the learner that failed validation, dropped
     bytes_sent: int = 0  # every part of every message sent, headers included
+    lost: str = ""  # why the learner is lost, once it is
+    lost_after_frame: int | None = None  # the last frame sent before it was
     # Milliseconds from taking weights off the socket to the tracker using them (applied()).
     swap_delays_ms: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
@@ -173,7 +185,21 @@ class LearnerLink:
         self.sock.setsockopt(zmq.LINGER, self.policy.linger_ms)
         self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
         self.sock.setsockopt(zmq.RCVHWM, 1000)
+        self.sock.setsockopt(zmq.SNDTIMEO, 1000)  # blocking sends wait in slices (_send)
         self.sock.connect(endpoint)
+        # The pulse carries no message; its connection events tell a learner that died or
+        # stalled from one that is just busy.
+        self._pulse = (context or zmq.Context.instance()).socket(zmq.DEALER)
+        self._pulse.setsockopt(zmq.LINGER, 0)
+        self._pulse.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
+        self._pulse.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        self._monitor = self._pulse.get_monitor_socket(zmq.EVENT_CONNECTED
+                                                       | zmq.EVENT_DISCONNECTED)
+        self._pulse.connect(endpoint)
+        self._poller = zmq.Poller()
+        self._poller.register(self.sock, zmq.POLLIN)
+        self._poller.register(self._monitor, zmq.POLLIN)
+        self._connected = False
         self.seq: str | None = None
         self.frame = 0  # last frame sent
         self._model_version = 0  # version the tracker is using: see applied()
@@ -203,12 +229,39 @@ class LearnerLink:
 
     # ------------------------------------------------------------ plumbing
 
+    def _peer_events(self) -> None:
+        """Take in connection events; raise :class:`LearnerLost` once the learner is gone."""
+        while self._monitor.poll(0):
+            event = recv_monitor_message(self._monitor)["event"]
+            if event == zmq.EVENT_CONNECTED:
+                self._connected = True
+            elif event == zmq.EVENT_DISCONNECTED and self._connected:
+                self._lose("the connection to the learner closed (it exited, or answered no "
+                           f"heartbeat for {HEARTBEAT_TIMEOUT_MS / 1000:.0f} s)")
+        if self.stats.lost:
+            raise LearnerLost(self.stats.lost)
+
+    def _lose(self, why: str) -> None:
+        if not self.stats.lost:
+            self.stats.lost, self.stats.lost_after_frame = why, self.frame
+            print(f"[tracker] learner lost after frame {self.frame} of {self.seq!r}: {why}; "
+                  "tracking goes on with the weights in use, without learning",
+                  file=sys.stderr, flush=True)
+
     def _send(self, msg: P.Message, block: bool = True) -> bool:
         parts = P.encode(msg)
-        try:
-            self.sock.send_multipart(parts, copy=False, flags=0 if block else zmq.NOBLOCK)
-        except zmq.Again:
-            return False
+        deadline = time.monotonic() + self.timeout
+        while True:
+            self._peer_events()
+            try:  # blocking sends wait in slices, so that a lost learner cannot hang them
+                self.sock.send_multipart(parts, copy=False, flags=0 if block else zmq.NOBLOCK)
+                break
+            except zmq.Again:
+                if not block:
+                    return False
+                if time.monotonic() > deadline:
+                    raise LearnerError(f"could not send {msg.TYPE} within "
+                                       f"{self.timeout:.0f}s") from None
         self.stats.bytes_sent += sum(P.part_view(p).nbytes for p in parts)
         if self.record:
             self.record("out", parts, self.seq or "", self.frame, self.model_version)
@@ -216,7 +269,12 @@ class LearnerLink:
 
     def _receive(self, timeout_ms: int) -> bool:
         """Take in one message if one arrives within ``timeout_ms``; returns whether one did."""
-        if not self.sock.poll(timeout_ms, zmq.POLLIN):
+        if self.stats.lost:
+            raise LearnerLost(self.stats.lost)
+        ready = dict(self._poller.poll(timeout_ms))
+        if self._monitor in ready:
+            self._peer_events()
+        if self.sock not in ready:
             return False
         parts = self.sock.recv_multipart(copy=False)
         if self.record:
@@ -281,8 +339,15 @@ class LearnerLink:
         Deterministic mode also fails when no welcome comes within ``timeout``. Async mode waits
         at most ``HANDSHAKE_WAIT`` seconds and then goes on without one: the hello is queued
         ahead of every frame, so a learner that is merely slow or stopped still serves the
-        stream in order once it runs, and the tracker never waits on it.
+        stream in order once it runs, and the tracker never waits on it. A learner lost during
+        the handshake leaves the link offline (returns None).
         """
+        try:
+            return self._connect()
+        except LearnerLost:
+            return None
+
+    def _connect(self) -> P.Welcome | None:
         self._send(self.hello)
         wait = self.policy.handshake_wait(self.timeout)
         answered = self._wait(lambda: self.welcome is not None or bool(self.stats.errors),
@@ -294,19 +359,30 @@ class LearnerLink:
                   f"without it ({self.policy.name})", file=sys.stderr, flush=True)
         return self.welcome
 
+    # Each call below survives the learner's loss: from then on the link is offline, frames are
+    # counted as dropped, no weights are due and no summary comes (stats.lost says why).
+
     def start_sequence(self, seq: str, reset: bool = True) -> None:
         self.seq, self._acks, self._done, self.frame = seq, {}, None, 0
-        self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
-                   block=self.policy.blocking_sends)
-        wait = self.policy.seq_start_wait(self.timeout)
-        if wait is not None:
-            self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start", wait)
+        try:
+            self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
+                       block=self.policy.blocking_sends)
+            wait = self.policy.seq_start_wait(self.timeout)
+            if wait is not None:
+                self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start", wait)
+        except LearnerLost:
+            pass
 
     def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray) -> bool:
-        """Stream one frame's patches; in async mode returns False when it had to be dropped."""
+        """Stream one frame's patches; returns False when it was dropped (async mode, a full
+        queue; any mode, the learner lost)."""
         self.frame = frame
-        ok = self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame,
-                                boxes=boxes, patches=patches), block=self.policy.blocking_sends)
+        try:
+            ok = self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame,
+                                    boxes=boxes, patches=patches),
+                            block=self.policy.blocking_sends)
+        except LearnerLost:
+            ok = False
         if ok:
             self.stats.sent += 1
         else:
@@ -319,22 +395,32 @@ class LearnerLink:
         Deterministic: blocks until frame ``frame - lag`` (or the sequence start) is
         acknowledged and returns the version named there. Async: the newest weights received.
         """
-        return self.policy.weights_due(self, frame)
+        try:
+            return self.policy.weights_due(self, frame)
+        except LearnerLost:
+            return None
 
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
         """Close the sequence; returns the learner's summary, or None if it did not come in
-        time (async mode waits at most ``wait`` seconds, default 2)."""
-        sent = self._send(P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames),
-                          block=self.policy.blocking_sends)
-        if not sent:
-            return None
-        self._wait(lambda: self._done is not None, "seq_done",
-                   self.policy.seq_done_wait(self.timeout, wait))
+        time (async mode waits at most ``wait`` seconds, default 2) or the learner is lost."""
+        try:
+            if self._send(P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames),
+                          block=self.policy.blocking_sends):
+                self._wait(lambda: self._done is not None, "seq_done",
+                           self.policy.seq_done_wait(self.timeout, wait))
+        except LearnerLost:
+            pass
         done, self.seq = self._done, None
         return done
 
     def close(self) -> None:
         try:
-            self._send(P.Bye(stream=self.hello.stream), block=False)
+            if not self.stats.lost:
+                self._send(P.Bye(stream=self.hello.stream), block=False)
+        except LearnerLost:
+            pass
         finally:
+            self._pulse.disable_monitor()
+            self._monitor.close()
+            self._pulse.close()
             self.sock.close()

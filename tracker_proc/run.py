@@ -36,6 +36,10 @@ class SequenceReport:
     sent: int = 0
     dropped: int = 0
     learner: dict | None = None  # the learner's seq_done summary
+    # When the learner was lost (died or stalled): the last frame of this sequence it was sent
+    # (0: lost before the sequence began), and why. Tracking went on with the weights in use.
+    learning_stopped_at: int | None = None
+    learner_lost: str = ""
     precision: str = "fp32"  # what the tracker's CNN computed in
     # Timing, machine-dependent (never compared between runs): mean milliseconds per frame of
     # each stage; percentiles of each frame's own time (waits for the learner left out), with
@@ -72,6 +76,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         link.start_sequence(seq.name, reset=True)
         sent0, dropped0 = link.stats.sent, link.stats.dropped
         bytes0, delays0 = link.stats.bytes_sent, len(link.stats.swap_delays_ms)
+        lost_before = bool(link.stats.lost)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     watch = Stopwatch(waits=("learner_wait",))
     start = time.perf_counter()
@@ -123,6 +128,9 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
         report.wire_bytes = link.stats.bytes_sent - bytes0
         report.swap_delay_ms = [round(d, 3) for d in link.stats.swap_delays_ms[delays0:]]
+        if link.stats.lost:
+            report.learner_lost = link.stats.lost
+            report.learning_stopped_at = 0 if lost_before else link.stats.lost_after_frame
     timing = watch.summary()
     report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
     rows = tracker.results()
