@@ -137,9 +137,8 @@ class OnlineLearner:
         if len(patches) == 0:
             st.buffers = []
             return StepReport(0, False)
-        self.model.eval()
         t0 = time.perf_counter()
-        descriptors = describe(self.model, patches, self.device, precision=self.precision)
+        descriptors = self.describe(patches)
         st.describe_s += time.perf_counter() - t0
         st.buffers, newest = update_buffers(st.buffers, descriptors, patches, frame,
                                             self.config.buffer_length)

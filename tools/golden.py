@@ -34,6 +34,7 @@ import msgpack
 import numpy as np
 
 from shared import protocol as P
+from tools.replay import message_type
 from tracker_proc.recording import Record
 
 SKETCH_BUCKETS = 64
@@ -68,7 +69,8 @@ def _floats(x: np.ndarray, reference: np.ndarray | None) -> dict:
 
 def summarize(rec: Record, reference: Mapping[str, np.ndarray]) -> dict:
     """The golden summary of one recorded message (see the module docstring)."""
-    out = {"type": "result" if rec.direction == "result" else _type(rec.parts), "seq": rec.seq,
+    kind = "result" if rec.direction == "result" else message_type(rec.parts)
+    out = {"type": kind, "seq": rec.seq,
            # A learner message's position is the tracker frame it arrived during: timing, not
            # content. Only its order among the learner's messages is deterministic.
            "frame": None if rec.direction == "l2t" else rec.frame,
@@ -88,11 +90,6 @@ def summarize(rec: Record, reference: Mapping[str, np.ndarray]) -> dict:
     elif isinstance(msg, P.Descriptors):
         out["floats"] = {"descriptors": _floats(msg.descriptors, None)}
     return out
-
-
-def _type(parts: list[bytes]) -> str:
-    head = msgpack.unpackb(parts[0], raw=False)
-    return str(head.get("type", "?")) if isinstance(head, dict) else "?"
 
 
 def _float_differences(where: str, want: dict, got: dict) -> list[str]:
