@@ -4,6 +4,7 @@
                      [--easy-positives] [--random-negatives] [--mode deterministic|async]
                      [--max-frames N] [--seed S] [--device auto|cpu|cuda] [--weights PATH]
                      [--precision auto|fp32|bf16] [--threads N]
+                     [--tracker paper|hybrid] [--hybrid-* ...]
 
 The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
 and applies the weights it publishes between frames. With ``--no-learning`` no learner is
@@ -20,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from tracker_proc.__main__ import add_tracker_args
+from tracker_proc.__main__ import add_tracker_args, tracker_flags
 
 ROOT = Path(__file__).resolve().parent
 
@@ -77,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
     seqs = [str(Path(d).resolve()) for d in args.seq]
     tracker_cmd = [sys.executable, "-m", "tracker_proc", "--seq", *seqs, "--out", args.out,
-                   "--mode", args.mode, "--lag", str(args.lag), *_common(args)]
+                   "--mode", args.mode, "--lag", str(args.lag), *tracker_flags(args),
+                   *_common(args)]
     if args.max_frames is not None:
         tracker_cmd += ["--max-frames", str(args.max_frames)]
     if args.no_learning:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 
@@ -27,3 +27,58 @@ class LearnerConfig:
     easy_positives: bool = False  # ablation: anchor one frame back instead of the oldest patch
     random_negatives: bool = False  # ablation: any other detection of the frame, not the nearest
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """Association rules of the hybrid tracker (:mod:`tracker_proc.hybrid`): the DELTA
+    descriptor with a constant-velocity motion model. Each default is a published tracker's or
+    follows from a principle; README.md lists them with their reasons. Every field is also a
+    ``--hybrid-*`` flag of the tracker and of ``launch.py``."""
+
+    high_score: float = field(default=0.5, metadata={
+        "help": "detections scoring this or more are confident (ByteTrack's default); scores "
+                "outside [0, 1] count as unknown and confident"})
+    low_score: float = field(default=0.1, metadata={
+        "help": "weak detections, [low, high), may only continue a track, by overlap"})
+    new_track_score: float = field(default=0.6, metadata={
+        "help": "score a detection needs to start a track (ByteTrack: high + 0.1)"})
+    min_hits: int = field(default=3, metadata={
+        "help": "consecutive matches that confirm a tentative track (SORT, DeepSORT)"})
+    max_lost_s: float = field(default=2.0, metadata={
+        "help": "seconds a confirmed track coasts on its motion model, open to "
+                "re-identification, before it ends"})
+    memory: int = field(default=8, metadata={
+        "help": "patches a track's appearance template averages (all re-described at every "
+                "weight swap)"})
+    appearance_weight: float = field(default=0.5, metadata={
+        "help": "share of appearance in the cost of confirmed tracks, overlap the rest"})
+    min_iou: float = field(default=0.3, metadata={
+        "help": "IoU an overlap-only match needs (weak detections, tentative tracks)"})
+    vouch_iou: float = field(default=0.5, metadata={
+        "help": "matches overlapping their prediction this much calibrate the appearance gate"})
+    adaptive_gate: bool = field(default=True, metadata={
+        "help": "gate appearance relative to recent true-match costs; off: the constant "
+                "--hybrid-gate-prior"})
+    gate_k: float = field(default=3.0, metadata={
+        "help": "appearance gate: median + k robust deviations of recent vouched costs"})
+    gate_window: int = field(default=100, metadata={
+        "help": "recent vouched costs the gate is computed from"})
+    gate_prior: float = field(default=0.59, metadata={
+        "help": "the gate until 20 costs are known (the paper's constant)"})
+    std_position: float = field(default=1.0 / 20, metadata={
+        "help": "Kalman position noise, a fraction of the box size (DeepSORT)"})
+    std_velocity: float = field(default=1.0 / 160, metadata={
+        "help": "Kalman velocity noise per reference frame, a fraction of the box size "
+                "(DeepSORT)"})
+    reference_fps: float = field(default=30.0, metadata={
+        "help": "frame rate the noise is given for; slower sequences get proportionally more "
+                "process noise per frame"})
+    smooth: bool = field(default=True, metadata={
+        "help": "report boxes smoothed over the whole track (Rauch-Tung-Striebel, at the end "
+                "of the sequence), which uses later detections too"})
+    filtered_boxes: bool = field(default=True, metadata={
+        "help": "without --hybrid-smooth: report the Kalman filter's box, not the detection"})
+    interpolate: bool = field(default=True, metadata={
+        "help": "report the frames a re-identified track coasted through (smoothed, else "
+                "linear), in the results file only: never used to associate"})

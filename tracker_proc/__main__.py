@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
 from pathlib import Path
 
 from shared.archs import ARCHS
-from shared.config import TrackerConfig
+from shared.config import HybridConfig, TrackerConfig
 from shared.runtime import PRECISIONS, configure_torch, float_platform, resolve_precision
 
 
@@ -47,6 +48,44 @@ def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> N
                    help="what the CNNs compute in: auto (default) takes bfloat16 where the "
                         "hardware has bf16 units (AMX, AVX-512 bf16, a recent GPU), float32 "
                         "elsewhere; fp32 is exact everywhere")
+    p.add_argument("--tracker", default="paper", choices=["paper", "hybrid"],
+                   help="paper (default): the paper's appearance-only association; hybrid: the "
+                        "same descriptor with a Kalman motion model, coasting through "
+                        "occlusions and re-identifying by appearance (--hybrid-* flags)")
+    g = p.add_argument_group("hybrid tracker (--tracker hybrid)")
+    for f in dataclasses.fields(HybridConfig):
+        flag = "--hybrid-" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            g.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                           help=f"{f.metadata['help']} (default: {f.default})")
+        else:
+            kind = int if f.type in (int, "int") else float
+            g.add_argument(flag, type=kind, default=f.default, metavar="X",
+                           help=f"{f.metadata['help']} (default: {f.default:g})")
+
+
+def tracker_config(args: argparse.Namespace) -> TrackerConfig | HybridConfig:
+    """The association rules the flags ask for."""
+    if args.tracker == "paper":
+        return TrackerConfig()
+    return HybridConfig(**{f.name: getattr(args, f"hybrid_{f.name}")
+                           for f in dataclasses.fields(HybridConfig)})
+
+
+def tracker_flags(args: argparse.Namespace) -> list[str]:
+    """``--tracker`` and the ``--hybrid-*`` flags that differ from their defaults, as a command
+    line (``launch.py`` hands them to the tracker process)."""
+    flags = ["--tracker", args.tracker]
+    for f in dataclasses.fields(HybridConfig):
+        value = getattr(args, f"hybrid_{f.name}")
+        if value == f.default:
+            continue
+        flag = "--hybrid-" + f.name.replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(flag if value else "--no-" + flag[2:])
+        else:
+            flags += [flag, repr(value)]
+    return flags
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -125,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             link.connect()
         for seq_dir in seq_dirs:
             seq = load_sequence(seq_dir)
-            report = track_sequence(seq, describer, out, config=TrackerConfig(), link=link,
+            report = track_sequence(seq, describer, out, config=tracker_config(args), link=link,
                                     max_frames=args.max_frames)
             reports.append(report)
             if recorder:

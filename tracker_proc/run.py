@@ -11,8 +11,9 @@ import numpy as np
 from tqdm import tqdm
 
 from shared.archs import arch_spec
-from shared.config import TrackerConfig
+from shared.config import HybridConfig, TrackerConfig
 from tracker_proc.describer import HotSwapDescriber
+from tracker_proc.hybrid import HybridTracker
 from tracker_proc.link import LearnerLink
 from tracker_proc.metrics import evaluate
 from tracker_proc.motio import Sequence, read_mot_file, write_results
@@ -55,8 +56,18 @@ class SequenceReport:
     results: str = ""
 
 
+def make_tracker(config: TrackerConfig | HybridConfig | None, frame_rate: float,
+                 ) -> Tracker | HybridTracker:
+    """The tracker a config is for: the paper's (``TrackerConfig``, the default) or the hybrid
+    one (``HybridConfig``), which needs the sequence's frame rate."""
+    if isinstance(config, HybridConfig):
+        return HybridTracker(config, frame_rate)
+    return Tracker(config)
+
+
 def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
-                   config: TrackerConfig | None = None, link: LearnerLink | None = None,
+                   config: TrackerConfig | HybridConfig | None = None,
+                   link: LearnerLink | None = None,
                    max_frames: int | None = None, progress: bool | None = None,
                    ) -> SequenceReport:
     """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
@@ -67,7 +78,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     patch_size = arch_spec(describer.arch).patch_size
-    tracker = Tracker(config)
+    tracker = make_tracker(config, seq.info.frame_rate)
     report = SequenceReport(sequence=seq.name, precision=describer.precision)
     if describer.reset():
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
@@ -91,6 +102,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("crop"):
                 patches, kept = crop_patches(image, dets, patch_size)
             boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
+            scores = dets[kept, 4] if len(kept) else np.zeros(0)
             report.detections += len(dets)
             report.empty_boxes += len(dets) - len(kept)
             swapped = False
@@ -113,7 +125,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("describe"):
                 descriptors = describer.describe(patches)
             with watch("associate"):
-                tracker.update(frame, boxes, descriptors, patches)
+                tracker.update(frame, boxes, descriptors, patches, scores)
             report.frames = frame
             watch.lap(marked=swapped)
     except BaseException:

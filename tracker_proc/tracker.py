@@ -31,8 +31,11 @@ class Tracker:
         self._next_id = 1
 
     def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
-               patches: np.ndarray) -> list[int]:
-        """Associate one frame; returns the track id given to each detection, in order."""
+               patches: np.ndarray, scores: np.ndarray | None = None) -> list[int]:
+        """Associate one frame; returns the track id given to each detection, in order.
+
+        ``scores`` are accepted for a common interface with the hybrid tracker and ignored: the
+        paper's tracker associates every detection alike."""
         tracks = np.stack([t.descriptor for t in self.live]) if self.live else np.zeros((0, 0))
         cost = cosine_distance_np(tracks, descriptors, normalize=True)
         matches, unmatched_tracks, unmatched_dets = min_cost_matching(cost, self.config.max_cost)

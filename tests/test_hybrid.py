@@ -1,0 +1,197 @@
+"""The hybrid tracker's rules: scores, the combined cost, confirmation, coasting and
+re-identification, the appearance memory and its re-description, the adaptive gate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.config import HybridConfig
+from tracker_proc.appearance import AdaptiveGate, AppearanceMemory
+from tracker_proc.hybrid import (
+    CONFIRMED,
+    TENTATIVE,
+    HybridTracker,
+    combined_cost,
+    interpolate_gaps,
+    split_by_score,
+)
+
+DIM = 16
+
+
+def _desc(k: int) -> np.ndarray:
+    """A unit descriptor, orthogonal for different ``k``."""
+    d = np.zeros(DIM, dtype=np.float32)
+    d[k] = 1
+    return d
+
+
+def _frame(tracker: HybridTracker, frame: int, objects: list[tuple[int, float, float]],
+           scores: list[float] | None = None) -> list[int]:
+    """``objects``: (appearance k, x, y) of 20 x 40 boxes."""
+    boxes = np.array([[x, y, 20.0, 40.0] for _, x, y in objects]).reshape(-1, 4)
+    desc = np.stack([_desc(k) for k, _, _ in objects]) if objects else np.zeros((0, DIM))
+    patches = np.zeros((len(objects), 2, 2, 3), np.uint8)
+    return tracker.update(frame, boxes, desc, patches,
+                          None if scores is None else np.array(scores))
+
+
+def test_scores_split_confident_weak_and_ignored():
+    conf, weak = split_by_score(np.array([-1.0, 0.9, 0.3, 0.05, 0.5, 7.0]), 0.5, 0.1)
+    assert conf.tolist() == [0, 1, 4, 5]  # -1 and 7 are not scores in [0, 1]: unknown
+    assert weak.tolist() == [2]
+
+
+def test_combined_cost_scales_each_term_at_its_gate():
+    app = np.array([[0.2, 0.5]])
+    iou = np.array([[0.8, 0.0]])
+    cost = combined_cost(app, iou, gate=0.4, weight=0.5)
+    assert cost[0, 0] == pytest.approx(0.5 * 0.2 / 0.4 + 0.5 * 0.2)
+    assert cost[0, 1] > 1e5  # beyond the appearance gate: infeasible
+    assert combined_cost(np.array([[0.4]]), np.array([[0.0]]), 0.4, 0.5)[0, 0] == 1.0
+
+
+def test_tracks_are_confirmed_after_min_hits_and_only_confirmed_ones_are_reported():
+    tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
+    for f in range(1, 3):
+        _frame(tr, f, [(0, 100 + 2 * f, 50)])
+    assert tr.live[0].state == TENTATIVE
+    assert tr.results() == []
+    _frame(tr, 3, [(0, 106, 50)])
+    assert tr.live[0].state == CONFIRMED
+    assert [r[0] for r in tr.results()] == [1, 2, 3]  # its tentative frames count too
+
+
+def test_a_tentative_track_ends_at_its_first_miss():
+    tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
+    _frame(tr, 1, [(0, 100, 50)])
+    _frame(tr, 2, [])
+    assert tr.live == [] and len(tr.ended) == 1
+
+
+def test_confirmed_tracks_coast_max_lost_seconds_then_end():
+    tr = HybridTracker(HybridConfig(max_lost_s=0.5), frame_rate=10)  # 5 frames
+    for f in range(1, 5):
+        _frame(tr, f, [(0, 100, 50)])
+    for f in range(5, 10):
+        _frame(tr, f, [])
+        assert len(tr.live) == 1 and tr.live[0].misses == f - 4
+    _frame(tr, 10, [])
+    assert tr.live == []
+
+
+def test_an_occluded_track_coasts_on_its_velocity_and_is_reidentified():
+    tr = HybridTracker(HybridConfig(max_lost_s=1.0), frame_rate=10)
+    ids = [_frame(tr, f, [(0, 10 + 5 * f, 50), (1, 300, 50)]) for f in range(1, 9)]
+    for f in range(9, 15):  # object 0 hidden for 6 frames, still walking
+        ids.append(_frame(tr, f, [(1, 300, 50)]))
+        coasting = next(t for t in tr.live if t.track_id == ids[0][0])
+        # Its prediction walks on (last seen at x = 50): it coasts, it does not stand still.
+        assert 50 + 2 * (f - 8) < coasting.predicted_box[0] < 10 + 5 * f + 3
+    ids.append(_frame(tr, 15, [(0, 10 + 5 * 15, 50), (1, 300, 50)]))
+    assert ids[-1] == ids[0]  # same identities after the occlusion
+    rows = [r for r in tr.results() if r[1] == ids[0][0]]
+    assert [r[0] for r in rows] == list(range(1, 16))  # the gap is filled in the results
+    for f, _, x, *_ in rows[2:]:  # smoothed boxes follow the walk, through the gap too
+        assert x == pytest.approx(10 + 5 * f, abs=1.0)
+
+
+@pytest.mark.parametrize("smooth", [True, False])
+def test_without_interpolation_only_matched_frames_are_reported(smooth):
+    tr = HybridTracker(HybridConfig(interpolate=False, smooth=smooth), frame_rate=10)
+    for f in [1, 2, 3, 4, 7, 8]:
+        _frame(tr, f, [(0, 100, 50)])
+        if f == 4:
+            _frame(tr, 5, [])
+            _frame(tr, 6, [])
+    _frame(tr, 9, [])  # a trailing miss is never reported
+    assert [r[0] for r in tr.results()] == [1, 2, 3, 4, 7, 8]
+    assert HybridTracker(HybridConfig(smooth=smooth, filtered_boxes=False)).results() == []
+
+
+def test_appearance_keeps_two_crossing_objects_apart():
+    """Two objects swap places between frames; motion alone would swap their ids."""
+    tr = HybridTracker(HybridConfig(appearance_weight=0.9), frame_rate=10)
+    first = [_frame(tr, f, [(0, 100, 50), (1, 110, 50)]) for f in range(1, 6)][-1]
+    swapped = _frame(tr, 6, [(1, 100, 50), (0, 110, 50)])
+    assert swapped == first[::-1]
+
+
+def test_weak_detections_only_continue_tracks():
+    tr = HybridTracker(HybridConfig(), frame_rate=10)
+    for f in range(1, 4):
+        _frame(tr, f, [(0, 100, 50)], scores=[0.9])
+    ids = _frame(tr, 4, [(0, 101, 50), (1, 300, 50)], scores=[0.3, 0.3])
+    assert ids[0] == tr.live[0].track_id and ids[1] == 0
+    assert len(tr.live[0].memory) == 3  # the weak patch was not remembered
+    assert _frame(tr, 5, [(1, 300, 50)], scores=[0.55])[0] == 0  # below new_track_score
+
+
+def test_redescribe_recomputes_every_remembered_descriptor():
+    tr = HybridTracker(HybridConfig(memory=2), frame_rate=10)
+    for f in range(1, 4):
+        _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
+    calls = []
+
+    def describe(patches):
+        calls.append(len(patches))
+        return np.tile(_desc(5), (len(patches), 1))
+
+    tr.redescribe(describe)
+    assert calls == [4]  # one batch: 2 tracks x 2 remembered patches
+    for t in tr.live:
+        np.testing.assert_allclose(t.memory.template, _desc(5))
+
+
+def test_memory_template_is_the_normalised_mean_of_the_last_patches():
+    mem = AppearanceMemory(2)
+    patch = np.zeros((2, 2, 3), np.uint8)
+    mem.add(patch, 3 * _desc(0))
+    np.testing.assert_allclose(mem.template, _desc(0))
+    mem.add(patch, _desc(1))
+    np.testing.assert_allclose(mem.template, (_desc(0) + _desc(1)) / np.sqrt(2), rtol=1e-6)
+    mem.add(patch, _desc(1))  # the oldest is forgotten
+    np.testing.assert_allclose(mem.template, _desc(1))
+    with pytest.raises(ValueError):
+        mem.set_descriptors(np.zeros((3, DIM)))
+    with pytest.raises(ValueError):
+        AppearanceMemory(0)
+
+
+def test_adaptive_gate_follows_the_costs_of_true_matches():
+    gate = AdaptiveGate(k=3.0, window=100, prior=0.59, min_samples=20)
+    rng = np.random.default_rng(0)
+    gate.observe(rng.normal(0.3, 0.02, 10))
+    assert gate.value == 0.59  # too few costs yet: the prior
+    gate.observe(rng.normal(0.3, 0.02, 90))
+    assert gate.value == pytest.approx(0.36, abs=0.015)  # about median + 3 sigma
+    # The descriptor learns, true pairs now cost more: the gate moves with them.
+    gate.observe(rng.normal(0.45, 0.02, 100))
+    assert gate.value == pytest.approx(0.51, abs=0.015)
+    gate.observe(np.full(100, 0.01))
+    assert gate.value == gate.floor
+
+
+def test_interpolate_gaps_fills_only_short_gaps():
+    boxes = [np.array([0.0, 0, 10, 10]), np.array([30.0, 0, 10, 10]),
+             np.array([100.0, 0, 10, 10])]
+    frames, out = interpolate_gaps([1, 4, 20], boxes, max_gap=5)
+    assert frames == [1, 2, 3, 4, 20]
+    assert out[1][0] == pytest.approx(10) and out[2][0] == pytest.approx(20)
+
+
+def test_every_parameter_is_a_flag_documented_in_the_readme():
+    import dataclasses
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    readme = (root / "README.md").read_text()
+    helptext = subprocess.run([sys.executable, str(root / "launch.py"), "--help"],
+                              capture_output=True, text=True, check=True).stdout
+    for f in dataclasses.fields(HybridConfig):
+        flag = "--hybrid-" + f.name.replace("_", "-")
+        assert flag in helptext, flag
+        assert f"`{flag}" in readme, f"README.md does not list {flag}"

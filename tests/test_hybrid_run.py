@@ -1,0 +1,91 @@
+"""The hybrid tracker end to end on a generated sequence with an occlusion: where the paper's
+tracker breaks the hidden object's identity, the hybrid one keeps it; with learning it swaps
+weights, re-describes its memories and stays deterministic."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tools.synth import make_sequence
+from tracker_proc.boxes import box_iou
+from tracker_proc.motio import read_mot_file
+
+ROOT = Path(__file__).resolve().parent.parent
+NAME = "SYNTH-OCC"
+HIDDEN = range(20, 28)  # frames in which one object gets no detection: 8 > the paper's 1 miss
+
+pytestmark = pytest.mark.slow
+
+
+def _run(*args: str, launcher: str = "tracker_proc") -> None:
+    cmd = ([sys.executable, "-m", "tracker_proc"] if launcher == "tracker_proc"
+           else [sys.executable, str(ROOT / "launch.py")])
+    proc = subprocess.run([*cmd, "--precision", "fp32", "--threads", "1", *args],
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+@pytest.fixture(scope="module")
+def occluded(tmp_path_factory) -> tuple[Path, int]:
+    """A clean sequence in which the object seen longest loses its detections in HIDDEN."""
+    seq = make_sequence(tmp_path_factory.mktemp("occ"), name=NAME, num_frames=45,
+                        num_objects=4, seed=1, det_miss_rate=0.0, false_positive_rate=0.0)
+    gt = read_mot_file(seq / "gt" / "gt.txt")
+    ids, counts = np.unique(gt[:, 1], return_counts=True)
+    hidden = int(ids[np.argmax(counts)])
+    det_path = seq / "det" / "det.txt"
+    lines = det_path.read_text().splitlines()
+    dets = read_mot_file(det_path)
+    keep = []
+    for row in dets:
+        box = gt[(gt[:, 0] == row[0]) & (gt[:, 1] == hidden), 2:6]
+        covers = len(box) and box_iou(row[2:6], box)[0, 0] > 0.5
+        keep.append(not (int(row[0]) in HIDDEN and covers))
+    assert keep.count(False) == len(HIDDEN)
+    det_path.write_text("".join(f"{ln}\n" for ln, k in zip(lines, keep, strict=True) if k))
+    return seq, hidden
+
+
+def _ids_of(gt_id: int, seq: Path, results: Path) -> set[int]:
+    """Result ids that cover ground-truth object ``gt_id`` (IoU >= 0.5) in any frame."""
+    gt = read_mot_file(seq / "gt" / "gt.txt")
+    res = read_mot_file(results)
+    found = set()
+    for frame, _, x, y, w, h in gt[gt[:, 1] == gt_id][:, :6]:
+        rows = res[res[:, 0] == frame]
+        if len(rows):
+            iou = box_iou([x, y, w, h], rows[:, 2:6])[0]
+            if iou.max() >= 0.5:
+                found.add(int(rows[np.argmax(iou), 1]))
+    return found
+
+
+def test_hybrid_keeps_the_identity_the_paper_tracker_breaks(occluded, tmp_path):
+    seq, hidden = occluded
+    _run("--seq", str(seq), "--out", str(tmp_path / "paper"), "--tracker", "paper")
+    _run("--seq", str(seq), "--out", str(tmp_path / "hybrid"), "--tracker", "hybrid")
+    paper = _ids_of(hidden, seq, tmp_path / "paper" / f"{NAME}.txt")
+    hybrid = _ids_of(hidden, seq, tmp_path / "hybrid" / f"{NAME}.txt")
+    assert len(paper) >= 2, paper  # a new identity after the gap
+    assert len(hybrid) == 1, hybrid
+    m = json.loads((tmp_path / "hybrid" / f"{NAME}.metrics.json").read_text())
+    assert m["IDSW"] == 0
+
+
+def test_hybrid_learns_swaps_and_is_deterministic(occluded, tmp_path):
+    seq, _ = occluded
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        _run("--seq", str(seq), "--out", str(out), "--tracker", "hybrid", launcher="launch")
+    report = json.loads((outs[0] / f"{NAME}.run.json").read_text())
+    assert report["swaps"] and report["swaps"][-1]["version"] > 0  # learned weights in use
+    assert report["stage_ms"]["redescribe"] > 0
+    assert ((outs[0] / f"{NAME}.txt").read_bytes() == (outs[1] / f"{NAME}.txt").read_bytes())

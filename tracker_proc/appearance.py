@@ -1,0 +1,100 @@
+"""Appearance of a track over time: a memory of its last patches, and a gate that follows the
+descriptor as it learns."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    """``v`` scaled to unit length (a zero vector stays zero)."""
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+class AppearanceMemory:
+    """The last ``size`` patches of a track and their descriptors.
+
+    The track's template is the normalised mean of the remembered descriptors: one occluded or
+    badly cropped patch moves it by a ``1/size`` share only. Patches are kept so that
+    :meth:`redescribe` can recompute every descriptor after a weight swap, and template and
+    detections are always compared in one descriptor space.
+
+    Parameters
+    ----------
+    size : int
+        Patches remembered (>= 1); 1 is the paper's rule, the most recent patch only.
+    """
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"appearance memory size must be >= 1, got {size}")
+        self.patches: deque[np.ndarray] = deque(maxlen=size)
+        self.descriptors: deque[np.ndarray] = deque(maxlen=size)
+        self.template = np.zeros(0, dtype=np.float32)
+
+    def __len__(self) -> int:
+        return len(self.patches)
+
+    def add(self, patch: np.ndarray, descriptor: np.ndarray) -> None:
+        self.patches.append(patch)
+        self.descriptors.append(unit(np.asarray(descriptor, dtype=np.float32)))
+        self._refresh()
+
+    def set_descriptors(self, descriptors: np.ndarray) -> None:
+        """Replace every remembered descriptor (oldest first), e.g. after a weight swap."""
+        if len(descriptors) != len(self.patches):
+            raise ValueError(f"{len(descriptors)} descriptors for {len(self.patches)} patches")
+        self.descriptors = deque((unit(np.asarray(d, dtype=np.float32)) for d in descriptors),
+                                 maxlen=self.patches.maxlen)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self.template = unit(np.mean(np.stack(self.descriptors), axis=0))
+
+
+class AdaptiveGate:
+    """An appearance gate relative to the costs true matches have now, not a constant.
+
+    The gate is ``median + k * 1.4826 * MAD`` of the last ``window`` costs of matches that
+    motion vouches for (a robust "k standard deviations above typical"). Learning spreads
+    cosine distances apart, so a constant gate that suits the pretrained descriptor rejects
+    more and more true pairs as the model learns; this one moves with them. A weight swap is
+    one optimisation step, a small move of the descriptor space, so the window is not cleared
+    at a swap: within a few frames it holds only costs measured under recent weights.
+
+    Parameters
+    ----------
+    k : float
+        Robust standard deviations above the median.
+    window : int
+        Costs kept.
+    prior : float
+        The gate until ``min_samples`` costs are known.
+    min_samples : int
+    floor, ceiling : float
+        Bounds of the gate, so a window of near-identical costs cannot close it and a
+        degenerate one cannot open it to everything.
+    """
+
+    def __init__(self, k: float = 3.0, window: int = 100, prior: float = 0.59,
+                 min_samples: int = 20, floor: float = 0.05, ceiling: float = 0.9) -> None:
+        self.k, self.prior, self.min_samples = k, prior, min_samples
+        self.floor, self.ceiling = floor, ceiling
+        self.costs: deque[float] = deque(maxlen=window)
+        self.value = prior
+
+    def observe(self, costs: np.ndarray | list[float]) -> None:
+        self.costs.extend(float(c) for c in costs)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        if len(self.costs) < self.min_samples:
+            self.value = self.prior
+            return
+        c = np.asarray(self.costs)
+        med = float(np.median(c))
+        mad = float(np.median(np.abs(c - med)))
+        self.value = float(np.clip(med + self.k * 1.4826 * mad, self.floor, self.ceiling))

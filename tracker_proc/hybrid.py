@@ -1,0 +1,328 @@
+"""The hybrid tracker: the DELTA descriptor combined with motion, for occlusions and re-ids.
+
+Per frame, after every track's Kalman prediction:
+
+1. *Confirmed* tracks (followed or lost) and confident detections: a cost that mixes
+   appearance (template against descriptor, under an :class:`AdaptiveGate`) and overlap with
+   the predicted box, pairs beyond the motion gate (Mahalanobis) excluded; Hungarian.
+2. Confirmed tracks followed until the previous frame, still unmatched, and the detections
+   left, confident or not: overlap only (as ByteTrack's second stage; a weak or occluded
+   detection is better placed by motion than by its patch).
+3. *Tentative* tracks and the confident detections left: overlap and appearance.
+4. Unmatched tentative tracks end; unmatched confirmed ones coast on their motion model for up
+   to ``max_lost_s`` seconds, in which stage 1 can re-identify them. Confident detections left
+   start tentative tracks, confirmed after ``min_hits`` matches in a row.
+
+Detection scores outside ``[0, 1]`` (such as MOTChallenge's ``-1``) count as unknown and
+confident, so detectors without scores need no flag.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from shared.config import HybridConfig
+from shared.distance import cosine_distance_np
+from tracker_proc.appearance import AdaptiveGate, AppearanceMemory
+from tracker_proc.association import min_cost_matching
+from tracker_proc.boxes import box_iou
+from tracker_proc.kalman import CHI2_95_4DOF, ConstantVelocity, cxcywh_to_xywh, xywh_to_cxcywh
+
+TENTATIVE, CONFIRMED = "tentative", "confirmed"
+_INFEASIBLE = 1e6
+
+
+class _Pairs(NamedTuple):
+    """``(tracks, detections)`` matrices of one frame: appearance cost, IoU with the predicted
+    box, squared Mahalanobis distance."""
+
+    app: np.ndarray
+    iou: np.ndarray
+    motion: np.ndarray
+
+
+@dataclass
+class HybridTrack:
+    """One object hypothesis with a motion state and an appearance memory.
+
+    Attributes
+    ----------
+    track_id : int
+    mean, cov : (8,), (8, 8)
+        Kalman state on ``cx, cy, w, h`` and their velocities.
+    memory : AppearanceMemory
+    state : str
+        ``"tentative"`` until ``min_hits`` consecutive matches, then ``"confirmed"``.
+    hits : int
+        Matches so far.
+    misses : int
+        Frames since the last match (0: matched this frame).
+    frames, boxes : list
+        Frames the track was matched in and the detected ``x, y, w, h`` box there.
+    history : list
+        Every frame since the first match with the Kalman state predicted for it and the state
+        after its measurement (the same when it had none), for smoothing the results.
+    """
+
+    track_id: int
+    mean: np.ndarray
+    cov: np.ndarray
+    memory: AppearanceMemory
+    state: str = TENTATIVE
+    hits: int = 0
+    misses: int = 0
+    frames: list[int] = field(default_factory=list)
+    boxes: list[np.ndarray] = field(default_factory=list)
+    # Per frame since the first match: (frame, predicted mean, cov, corrected mean, cov).
+    history: list[tuple] = field(default_factory=list, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def predicted_box(self) -> np.ndarray:
+        """The motion model's ``x, y, w, h`` box for the current frame."""
+        return cxcywh_to_xywh(self.mean[:4])[0]
+
+
+def split_by_score(scores: np.ndarray, high: float, low: float,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of confident (score >= ``high``, or unknown) and weak (``low <= s < high``)
+    detections; scores outside ``[0, 1]`` are unknown. Detections below ``low`` are neither."""
+    s = np.asarray(scores, dtype=np.float64)
+    known = (s >= 0) & (s <= 1)
+    confident = ~known | (s >= high)
+    weak = known & (s >= low) & (s < high)
+    return np.flatnonzero(confident), np.flatnonzero(weak)
+
+
+def combined_cost(appearance: np.ndarray, iou: np.ndarray, gate: float, weight: float,
+                  ) -> np.ndarray:
+    """Appearance and overlap in one cost, each scaled to ``[0, 1]`` at its gate.
+
+    ``weight * appearance / gate + (1 - weight) * (1 - iou)``; pairs whose appearance is beyond
+    ``gate`` are infeasible. A lost track has little or no overlap with anything, so it is
+    matched on appearance alone, at a cost no better than ``1 - weight``.
+    """
+    cost = weight * appearance / gate + (1 - weight) * (1 - iou)
+    return np.where(appearance > gate, _INFEASIBLE, cost)
+
+
+class HybridTracker:
+    """Appearance plus motion association; same interface as :class:`tracker_proc.tracker.Tracker`.
+
+    Parameters
+    ----------
+    config : HybridConfig
+    frame_rate : float
+        Of the sequence; converts the seconds of ``max_lost_s`` into frames.
+    """
+
+    def __init__(self, config: HybridConfig | None = None, frame_rate: float = 30.0) -> None:
+        self.config = c = config or HybridConfig()
+        self.motion = ConstantVelocity(c.std_position, c.std_velocity,
+                                       c.reference_fps / frame_rate)
+        self.gate = AdaptiveGate(k=c.gate_k, window=c.gate_window, prior=c.gate_prior)
+        self.max_lost = max(1, round(c.max_lost_s * frame_rate))
+        self.live: list[HybridTrack] = []
+        self.ended: list[HybridTrack] = []
+        self._next_id = 1
+
+    # -- one frame ---------------------------------------------------------------------------
+
+    def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
+               patches: np.ndarray, scores: np.ndarray | None = None) -> list[int]:
+        """Associate one frame; returns the track id given to each detection (0: none).
+
+        ``descriptors`` are unit rows, as :mod:`shared.models` returns them."""
+        c = self.config
+        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        n = len(boxes)
+        scores = np.full(n, -1.0) if scores is None else np.asarray(scores, dtype=np.float64)
+        self._predict(frame)
+        pairs = self._pairs(boxes, descriptors)
+        confident, weak = split_by_score(scores, c.high_score, c.low_score)
+        weak_set = set(weak.tolist())
+        confirmed = [i for i, t in enumerate(self.live) if t.state == CONFIRMED]
+        tentative = [i for i, t in enumerate(self.live) if t.state == TENTATIVE]
+
+        # 1. Confirmed tracks, confident detections: appearance and overlap, motion-gated.
+        m1, unmatched, left = self._match(pairs, confirmed, confident.tolist(), appearance=True)
+        # 2. Tracks followed until last frame, by overlap only, with every detection left.
+        recent = [t for t in unmatched if self.live[t].misses == 0]
+        m2, _, rest = self._match(pairs, recent, sorted(left + weak.tolist()),
+                                  appearance=False)
+        left = [d for d in rest if d not in weak_set]
+        # 3. Tentative tracks, confident detections left.
+        m3, _, left = self._match(pairs, tentative, left, appearance=True)
+        matches = m1 + m2 + m3
+
+        if c.adaptive_gate:
+            # Matches that motion vouches for are true pairs whatever their appearance: their
+            # costs say what a true match costs under the current weights.
+            self.gate.observe([pairs.app[t, d] for t, d in matches
+                               if self.live[t].hits >= c.min_hits
+                               and pairs.iou[t, d] >= c.vouch_iou])
+        ids = [0] * n
+        for t, d in matches:
+            # Weak detections place the box but do not enter the appearance memory.
+            self._hit(self.live[t], frame, boxes[d], descriptors[d], patches[d],
+                      remember=d not in weak_set)
+            ids[d] = self.live[t].track_id
+        matched = {t for t, _ in matches}
+        survivors: list[HybridTrack] = []
+        for i, track in enumerate(self.live):
+            if i not in matched:
+                track.misses += 1
+                if track.state == TENTATIVE or track.misses > self.max_lost:
+                    self.ended.append(track)
+                    continue
+            survivors.append(track)
+        for d in left:
+            if 0 <= scores[d] <= 1 and scores[d] < c.new_track_score:
+                continue
+            track = self._start(boxes[d])
+            self._hit(track, frame, boxes[d], descriptors[d], patches[d], remember=True)
+            survivors.append(track)
+            ids[d] = track.track_id
+        self.live = survivors
+        return ids
+
+    def _predict(self, frame: int) -> None:
+        if not self.live:
+            return
+        mean, cov = self.motion.predict(np.stack([t.mean for t in self.live]),
+                                        np.stack([t.cov for t in self.live]))
+        for t, m, p in zip(self.live, mean, cov, strict=True):
+            t.mean, t.cov = m, p
+            t.history.append((frame, m, p, m, p))  # corrected in _hit if matched
+
+    def _pairs(self, boxes: np.ndarray, descriptors: np.ndarray) -> _Pairs:
+        """Every live track against every detection, computed once per frame."""
+        n, m = len(self.live), len(boxes)
+        if not n or not m:
+            empty = np.zeros((n, m))
+            return _Pairs(empty, empty, empty)
+        mean = np.stack([t.mean for t in self.live])
+        templates = np.stack([t.memory.template for t in self.live])
+        return _Pairs(
+            app=cosine_distance_np(templates, descriptors),  # unit rows on both sides
+            iou=box_iou(cxcywh_to_xywh(mean[:, :4]), boxes),
+            motion=self.motion.gating_distance(mean, np.stack([t.cov for t in self.live]),
+                                               xywh_to_cxcywh(boxes)))
+
+    def _match(self, pairs: _Pairs, tracks: list[int], dets: list[int], *, appearance: bool,
+               ) -> tuple[list[tuple[int, int]], list[int], list[int]]:
+        """Hungarian matching of ``tracks`` (indices into ``self.live``) with ``dets``; returns
+        matches and what is left of both, as indices of the same kind."""
+        if not tracks or not dets:
+            return [], list(tracks), list(dets)
+        block = np.ix_(tracks, dets)
+        if appearance:
+            cost = combined_cost(pairs.app[block], pairs.iou[block], self.gate.value,
+                                 self.config.appearance_weight)
+            cost[pairs.motion[block] > CHI2_95_4DOF] = _INFEASIBLE
+            limit = 1.0
+        else:
+            cost = 1 - pairs.iou[block]
+            limit = 1 - self.config.min_iou
+        found, un_t, un_d = min_cost_matching(cost, limit)
+        return ([(tracks[r], dets[k]) for r, k in found], [tracks[r] for r in un_t],
+                [dets[k] for k in un_d])
+
+    def _start(self, box: np.ndarray) -> HybridTrack:
+        mean, cov = self.motion.initiate(xywh_to_cxcywh(box))
+        track = HybridTrack(self._next_id, mean[0], cov[0],
+                            AppearanceMemory(self.config.memory))
+        self._next_id += 1
+        return track
+
+    def _hit(self, track: HybridTrack, frame: int, box: np.ndarray, descriptor: np.ndarray,
+             patch: np.ndarray, *, remember: bool) -> None:
+        if track.hits:
+            mean, cov = self.motion.update(track.mean[None], track.cov[None],
+                                           xywh_to_cxcywh(box))
+            track.mean, track.cov = mean[0], cov[0]
+            track.history[-1] = (*track.history[-1][:3], track.mean, track.cov)
+        else:
+            track.history.append((frame, track.mean, track.cov, track.mean, track.cov))
+        if remember or not len(track.memory):
+            track.memory.add(patch, descriptor)
+        track.hits += 1
+        track.misses = 0
+        track.frames.append(frame)
+        track.boxes.append(np.asarray(box[:4], dtype=np.float64))
+        if track.state == TENTATIVE and track.hits >= self.config.min_hits:
+            track.state = CONFIRMED
+
+    # -- weights, results --------------------------------------------------------------------
+
+    def redescribe(self, describe: Callable[[np.ndarray], np.ndarray]) -> None:
+        """Recompute every remembered descriptor with the new weights (after a swap), in one
+        call, so that templates and detections share one descriptor space."""
+        if not self.live:
+            return
+        sizes = [len(t.memory) for t in self.live]
+        fresh = describe(np.stack([p for t in self.live for p in t.memory.patches]))
+        start = 0
+        for track, size in zip(self.live, sizes, strict=True):
+            track.memory.set_descriptors(fresh[start:start + size])
+            start += size
+
+    def tracks(self) -> list[HybridTrack]:
+        """Every track so far, ended and live, in id order."""
+        return sorted(self.ended + self.live, key=lambda t: t.track_id)
+
+    def results(self) -> list[tuple[int, int, float, float, float, float]]:
+        """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed."""
+        rows = []
+        for track in self.tracks():
+            if track.state != CONFIRMED:
+                continue
+            frames, boxes = self._track_boxes(track)
+            for f, b in zip(frames, boxes, strict=True):
+                rows.append((f, track.track_id, *map(float, b)))
+        return rows
+
+    def _track_boxes(self, track: HybridTrack) -> tuple[list[int], list[np.ndarray]]:
+        """The frames and boxes a track reports: its matches, and with ``interpolate`` the
+        frames it coasted through between two matches."""
+        c = self.config
+        if c.smooth:
+            # The frames from the first match to the last (trailing coasting frames dropped).
+            hist = track.history[:len(track.history) - track.misses]
+            means, _ = self.motion.smooth(*(np.stack([h[i] for h in hist])
+                                            for i in range(1, 5)))
+            boxes = cxcywh_to_xywh(means[:, :4])
+            matched = set(track.frames)
+            keep = [k for k, h in enumerate(hist) if c.interpolate or h[0] in matched]
+            return [hist[k][0] for k in keep], [boxes[k] for k in keep]
+        if c.filtered_boxes:
+            by_frame = {h[0]: h[3] for h in track.history}
+            src = [cxcywh_to_xywh(by_frame[f][:4])[0] for f in track.frames]
+        else:
+            src = track.boxes
+        if c.interpolate:
+            return interpolate_gaps(track.frames, src, self.max_lost)
+        return track.frames, src
+
+
+def interpolate_gaps(frames: list[int], boxes: list[np.ndarray], max_gap: int,
+                     ) -> tuple[list[int], list[np.ndarray]]:
+    """Fill each gap of at most ``max_gap`` frames between two matches linearly."""
+    out_f, out_b = [], []
+    for i, (f, b) in enumerate(zip(frames, boxes, strict=True)):
+        if i:
+            gap = f - frames[i - 1]
+            if 1 < gap <= max_gap + 1:
+                for k in range(1, gap):
+                    w = k / gap
+                    out_f.append(frames[i - 1] + k)
+                    out_b.append((1 - w) * boxes[i - 1] + w * b)
+        out_f.append(f)
+        out_b.append(b)
+    return out_f, out_b
