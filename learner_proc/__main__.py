@@ -6,7 +6,9 @@ import argparse
 import os
 import signal
 import sys
+from pathlib import Path
 
+from learner_proc.checkpoint import DEFAULT_EVERY
 from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
 from shared.runtime import PRECISIONS, configure_torch, resolve_precision
@@ -31,6 +33,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
     p.add_argument("--stream-timeout", type=float, default=600.0,
                    help="seconds of silence after which a stream is dropped")
+    p.add_argument("--checkpoint-dir", metavar="DIR",
+                   help="write checkpoints (weights, Adam's state, counters) here, atomically; "
+                        "without --resume, a start clears the ckpt-* files already there")
+    p.add_argument("--checkpoint-every", type=int, default=DEFAULT_EVERY, metavar="K",
+                   help=f"with --checkpoint-dir: a checkpoint every K optimisation steps "
+                        f"(0: only on exit), and one on exit, SIGTERM included "
+                        f"(default: {DEFAULT_EVERY})")
+    p.add_argument("--resume", action="store_true",
+                   help="start from the newest valid checkpoint in --checkpoint-dir (refused "
+                        "ones are named and skipped; none valid: the pretrained weights)")
+    p.add_argument("--save-weights", metavar="DIR",
+                   help="at the end of each sequence write its weights to DIR/<seq>.weights.npz "
+                        "with a digest sidecar <seq>.weights.json (loadable with --weights)")
     # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal when any
     # stream's frame K arrives, before it is observed.
     p.add_argument("--fault-at-frame", default="", help=argparse.SUPPRESS)
@@ -39,6 +54,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.resume and not args.checkpoint_dir:
+        print("[learner] error: --resume needs --checkpoint-dir", file=sys.stderr)
+        return 2
     device = configure_torch(args.device, args.threads, args.seed)
     precision, why = resolve_precision(args.precision, device)
     print(f"[learner] precision: {precision} ({why}), device {device}", file=sys.stderr)
@@ -56,12 +74,32 @@ def main(argv: list[str] | None = None) -> int:
                            random_negatives=args.random_negatives, seed=args.seed)
     learner = OnlineLearner(args.model, state, config, device, precision=precision,
                             train_threads=args.train_threads)
+    checkpointer = None
+    if args.checkpoint_dir:
+        from learner_proc import checkpoint
+
+        folder = Path(args.checkpoint_dir)
+        if args.resume:
+            checkpoint.resume(folder, learner, log)
+        elif gone := checkpoint.clear(folder):
+            log(f"fresh start: {gone} checkpoint files of an earlier run removed from {folder}")
+        checkpointer = checkpoint.Checkpointer(folder, args.checkpoint_every, log)
+        checkpointer.start(learner)
     if args.fault_at_frame:
         _inject_fault(learner, args.fault_at_frame)
     server = LearnerServer(learner, args.endpoint, once=args.once,
-                           stream_timeout=args.stream_timeout)
-    server.serve()
+                           stream_timeout=args.stream_timeout, checkpointer=checkpointer,
+                           save_weights=args.save_weights)
+    server.serve()  # returns on the last bye (--once), SIGTERM or SIGINT
+    if checkpointer:
+        path = checkpointer.save(learner, "exit")
+        log(f"checkpoint on exit: {path or 'the newest one is current'}; "
+            f"{checkpointer.written} written")
     return 0
+
+
+def log(line: str) -> None:
+    print(f"[learner] {line}", file=sys.stderr, flush=True)
 
 
 def _inject_fault(learner, spec: str) -> None:

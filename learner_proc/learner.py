@@ -47,6 +47,7 @@ class StepReport:
     triplets: int  # triplets mined from this frame
     trained: bool  # whether a batch was completed and an optimisation step taken
     loss: float | None = None
+    skipped: int = 0  # batches whose step was skipped: a non-finite loss, gradient or weight
 
 
 class OnlineLearner:
@@ -55,6 +56,10 @@ class OnlineLearner:
     Each stream has its own selective buffers; triplets from all streams fill one shared batch,
     and every full batch costs one Adam step, after which it is discarded. ``version`` counts the
     distinct weight states the learner has held: it increases on every step and every reset.
+
+    A step whose loss, gradients or resulting weights are not all finite is skipped: the model
+    and Adam's state stay as they were before it (``skipped`` counts them, ``last_skip`` says
+    why), the version does not move, and its batch is discarded like any other.
 
     Parameters
     ----------
@@ -84,6 +89,8 @@ class OnlineLearner:
         self.streams: dict[str, StreamState] = {}
         self.version = 0
         self.batches = 0
+        self.skipped = 0
+        self.last_skip = ""
         self.losses: list[float] = []
         self.reset(bump=False)
 
@@ -149,20 +156,25 @@ class OnlineLearner:
         if not self.learn:
             return StepReport(len(mined), False)
         self.pending.extend(mined)
-        trained, loss = False, None
+        trained, loss, skipped = False, None, 0
         # A frame can in principle complete more than one batch (many objects, small batches).
         while len(self.pending) >= self.config.batch_size:
             batch = self.pending[:self.config.batch_size]
             self.pending = self.pending[self.config.batch_size:]
             t0 = time.perf_counter()
-            loss = self.train_step(batch)
+            value = self.train_step(batch)
             st.train_s += time.perf_counter() - t0
+            if value is None:
+                skipped += 1
+                continue
+            loss = value
             st.steps += 1
             trained = True
-        return StepReport(len(mined), trained, loss)
+        return StepReport(len(mined), trained, loss, skipped)
 
-    def train_step(self, batch: list[Triplet]) -> float:
-        """One Adam step on the mean cosine triplet loss of ``batch``; returns the loss."""
+    def train_step(self, batch: list[Triplet]) -> float | None:
+        """One Adam step on the mean cosine triplet loss of ``batch``; returns the loss, or None
+        when the step was skipped because something was not finite (class docstring)."""
         threads = torch.get_num_threads()
         if self.train_threads:
             torch.set_num_threads(self.train_threads)
@@ -171,7 +183,7 @@ class OnlineLearner:
         finally:
             torch.set_num_threads(threads)
 
-    def _step(self, batch: list[Triplet]) -> float:
+    def _step(self, batch: list[Triplet]) -> float | None:
         self.model.train()
         b = len(batch)
         patches = np.stack([t.anchor for t in batch] + [t.positive for t in batch]
@@ -180,10 +192,101 @@ class OnlineLearner:
             emb = embed(self.model, to_input(patches, self.device))
         loss = cosine_triplet_loss(emb[:b], emb[b:2 * b], emb[2 * b:], self.config.margin)
         self.optimizer.zero_grad(set_to_none=True)
+        # Checked before Adam sees anything, so a bad batch leaves its moments untouched.
+        if not bool(torch.isfinite(loss.detach())):
+            return self._skip("loss")
         loss.backward()
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        if not _all_finite(p.grad for p in params):
+            self.optimizer.zero_grad(set_to_none=True)
+            return self._skip("gradient")
+        # Finite gradients can still overflow Adam's second moment into non-finite weights
+        # (|g| > 1.8e19): keep what the step changes, to put it back (a few ms a step).
+        saved = self._save_step_state()
         self.optimizer.step()
+        if not _all_finite(p.detach() for p in self.model.parameters()):
+            self._restore_step_state(saved)
+            return self._skip("weight")
         self.version += 1
         self.batches += 1
         value = float(loss.detach().cpu())
         self.losses.append(value)
         return value
+
+    def _skip(self, what: str) -> None:
+        self.skipped += 1
+        self.last_skip = f"non-finite {what}"
+        return None
+
+    def _save_step_state(self) -> tuple[list[torch.Tensor], dict]:
+        params = list(self.model.parameters())
+        adam = {p: {k: v.clone() for k, v in self.optimizer.state[p].items()}
+                for p in params if p in self.optimizer.state}
+        return [p.detach().clone() for p in params], adam
+
+    def _restore_step_state(self, saved: tuple[list[torch.Tensor], dict]) -> None:
+        values, adam = saved
+        with torch.no_grad():
+            for p, v in zip(self.model.parameters(), values, strict=True):
+                p.copy_(v)
+                if p in adam:
+                    self.optimizer.state[p] = adam[p]
+                else:  # no step yet: Adam initialises its moments at the next one
+                    self.optimizer.state.pop(p, None)
+        self.optimizer.zero_grad(set_to_none=True)
+
+    # ---------------------------------------------------------------- checkpoints
+
+    def training_state(self) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+        """Everything a resumed learner needs to continue as this one would: the weights
+        (``model:<name>``), Adam's moments and step count per parameter
+        (``adam:<name>:<what>``, none before the first step), and the counters. Buffers,
+        pending triplets and the random-negatives generator are not part of it."""
+        arrays = {f"model:{k}": v for k, v in self.state().items()}
+        for name, p in self.model.named_parameters():
+            for k, v in self.optimizer.state.get(p, {}).items():
+                arrays[f"adam:{name}:{k}"] = v.detach().cpu().numpy().astype(np.float32)
+        return arrays, {"version": self.version, "batches": self.batches,
+                        "skipped": self.skipped}
+
+    def training_shapes(self) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]]]:
+        """The shapes :meth:`training_state` holds: the weights' (always present) and Adam's
+        (all present or none)."""
+        spec = arch_spec(self.arch).state_shapes()
+        model = {f"model:{k}": tuple(s) for k, s in spec.items()}
+        adam = {}
+        for name, p in self.model.named_parameters():
+            adam[f"adam:{name}:step"] = ()
+            adam[f"adam:{name}:exp_avg"] = tuple(p.shape)
+            adam[f"adam:{name}:exp_avg_sq"] = tuple(p.shape)
+        return model, adam
+
+    def load_training_state(self, arrays: Mapping[str, np.ndarray],
+                            counters: Mapping[str, int]) -> None:
+        """Continue from :meth:`training_state`'s output (checked by the caller's reader,
+        :mod:`learner_proc.checkpoint`): weights, Adam's state and counters; pending triplets
+        are dropped and every stream's buffers forgotten."""
+        load_state(self.model, {k.split(":", 1)[1]: v for k, v in arrays.items()
+                                if k.startswith("model:")})
+        self.model.train()
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
+        for name, p in self.model.named_parameters():
+            if f"adam:{name}:step" in arrays:
+                # The dtypes and devices Adam gives its own state (step: a float32 scalar).
+                self.optimizer.state[p] = {
+                    "step": torch.tensor(float(arrays[f"adam:{name}:step"]),
+                                         dtype=torch.float32),
+                    "exp_avg": torch.from_numpy(np.array(arrays[f"adam:{name}:exp_avg"],
+                                                         dtype=np.float32)).to(p.device),
+                    "exp_avg_sq": torch.from_numpy(np.array(arrays[f"adam:{name}:exp_avg_sq"],
+                                                            dtype=np.float32)).to(p.device)}
+        self.pending = []
+        for state in self.streams.values():
+            state.buffers = []
+        self.version = int(counters["version"])
+        self.batches = int(counters["batches"])
+        self.skipped = int(counters.get("skipped", 0))
+
+
+def _all_finite(tensors) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in tensors)

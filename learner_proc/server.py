@@ -20,12 +20,15 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zmq
 
+from learner_proc.checkpoint import Checkpointer
 from learner_proc.learner import OnlineLearner
 from shared import protocol as P
 from shared.archs import arch_spec
+from shared.weights import save_weights
 
 MAX_STREAMS = 64
 MAX_ERROR_CHARS = 1000  # an error reply never echoes a peer's huge value back in full
@@ -46,6 +49,7 @@ class Session:
     last_frame: int = 0
     last_seen: float = field(default_factory=time.monotonic)
     loss_mark: int = 0  # index into learner.losses where the current sequence began
+    skip_mark: int = 0  # learner.skipped where the current sequence began
 
 
 class LearnerServer:
@@ -57,12 +61,18 @@ class LearnerServer:
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
     once : exit after the last stream says bye (how ``launch.py`` runs it)
     stream_timeout : seconds of silence after which a stream is dropped
+    checkpointer : writes checkpoints as steps are taken (:mod:`learner_proc.checkpoint`)
+    save_weights : a folder: at each ``seq_end`` the weights go to ``<seq>.weights.npz`` with
+        a digest sidecar (:func:`shared.weights.save_weights`), usable with ``--weights``
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
                  stream_timeout: float = 600.0, log: LOG = _stderr,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, checkpointer: Checkpointer | None = None,
+                 save_weights: str | Path | None = None) -> None:
         self.learner = learner
+        self.checkpointer = checkpointer
+        self.save_weights = Path(save_weights) if save_weights else None
         self.spec = arch_spec(learner.arch)
         self.once = once
         self.stream_timeout = stream_timeout
@@ -255,7 +265,7 @@ class LearnerServer:
         elif msg.reset:
             self.learner.reset()
             self.publish(s.hello.stream, msg.seq, 0)
-        s.loss_mark = len(self.learner.losses)
+        s.loss_mark, s.skip_mark = len(self.learner.losses), self.learner.skipped
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=0,
                                   model_version=self.learner.version))
 
@@ -273,7 +283,13 @@ class LearnerServer:
         s.last_frame = msg.frame
         if s.hello.learn:
             report = self.learner.observe(s.hello.stream, msg.frame, msg.patches)
+            if report.skipped:
+                self.log(f"{s.hello.stream}/{msg.seq} frame {msg.frame}: {report.skipped} "
+                         f"step(s) skipped ({self.learner.last_skip}), the model kept as it "
+                         f"was; {self.learner.skipped} skipped in all")
             if report.trained:
+                if self.checkpointer:  # before the ack: acked versions are on disk by then
+                    self.checkpointer.after_steps(self.learner)
                 self.publish(s.hello.stream, msg.seq, msg.frame)
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=msg.frame,
                                   model_version=self.learner.version))
@@ -283,9 +299,12 @@ class LearnerServer:
             raise P.ProtocolError(f"seq_end: sequence {msg.seq!r} was not started on this stream")
         st = self.learner.stream(s.hello.stream)
         losses = self.learner.losses[s.loss_mark:]
+        if self.save_weights:
+            self._save_weights(s, msg.seq)
         self.send(identity, P.SeqDone(stream=s.hello.stream, seq=msg.seq, frames=st.frames,
                                       triplets=st.triplets, batches=len(losses),
-                                      model_version=self.learner.version, losses=losses))
+                                      model_version=self.learner.version, losses=losses,
+                                      skipped=self.learner.skipped - s.skip_mark))
         self.log(f"{s.hello.stream}/{msg.seq}: {st.frames} frames, {st.triplets} triplets, "
                  f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}; "
                  f"describe {1000 * st.describe_s / max(st.frames, 1):.1f} ms/frame, "
@@ -293,6 +312,20 @@ class LearnerServer:
                  f"({st.describe_s + st.train_s:.1f} s busy)")
         s.seq = None
         self.learner.start_sequence(s.hello.stream)
+
+    def _save_weights(self, s: Session, seq: str) -> None:
+        # A stream's name may hold anything; a file name only what is safe everywhere.
+        name = "".join(c if c.isalnum() or c in "-_." else "_" for c in seq).lstrip(".")
+        path = self.save_weights / f"{name or 'seq'}.weights.npz"
+        try:
+            digest = save_weights(path, self.learner.arch, self.learner.state(),
+                                  version=self.learner.version, stream=s.hello.stream, seq=seq,
+                                  batches=self.learner.batches)
+        except OSError as exc:  # a full disk must not cost the stream its seq_done
+            self.log(f"could not save weights to {path}: {exc}")
+            return
+        self.log(f"{s.hello.stream}/{seq}: weights of version {self.learner.version} saved to "
+                 f"{path} (digest {digest[:16]})")
 
     def _close(self, identity: bytes) -> None:
         s = self.sessions.pop(identity, None)

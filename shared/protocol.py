@@ -138,6 +138,9 @@ class SeqDone:
     batches: int
     model_version: int
     losses: list[float] = field(default_factory=list)
+    # Optional (PROTOCOL.md §10): steps skipped since the seq_start because their loss, a
+    # gradient or the new weights were not finite; sent only when not 0.
+    skipped: int = 0
 
 
 @dataclass(frozen=True)
@@ -219,6 +222,10 @@ MESSAGE_TYPES: dict[str, type] = {
 # --------------------------------------------------------------------------------------------
 
 
+# Optional fields added to v1 (§10) that are left out of the header when at their default.
+_OMITTED_AT_DEFAULT: dict[str, tuple[str, ...]] = {"seq_done": ("skipped",)}
+
+
 def _header(msg: Message, **fields: Any) -> bytes:
     return msgpack.packb({"v": PROTOCOL_VERSION, "type": msg.TYPE, **fields}, use_bin_type=True)
 
@@ -261,7 +268,11 @@ def encode(msg: Message) -> list[Part]:
         head = _header(msg, model=msg.model, version=int(msg.version), digest=msg.digest,
                        tensors=specs, stream=msg.stream, seq=msg.seq, frame=int(msg.frame))
         return [head, *arrays]
-    return [_header(msg, **{f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)})]
+    fields = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    for name in _OMITTED_AT_DEFAULT.get(msg.TYPE, ()):
+        if fields[name] == 0:  # so that a peer that never uses it sends the bytes it always did
+            del fields[name]
+    return [_header(msg, **fields)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -485,7 +496,8 @@ def decode(parts: Sequence[Part]) -> Message:
                        frames=_nonneg(h, "frames"), triplets=_nonneg(h, "triplets"),
                        batches=_nonneg(h, "batches"), model_version=_nonneg(h, "model_version"),
                        losses=[float(x) for x in _float_list({**h, "losses": losses}, "losses",
-                                                             len(losses))])
+                                                             len(losses))],
+                       skipped=_nonneg(h, "skipped") if "skipped" in h else 0)
     if kind == "weights":
         return _weights(h, rest)
     if kind == "get_weights":

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 import socket
 import subprocess
@@ -24,6 +25,7 @@ import numpy as np
 
 from shared.archs import arch_spec
 from shared.digest import state_digest
+from shared.files import atomic_write
 from shared.lpips_ckpt import CheckpointError, parse_lpips_ckpt
 
 Log = Callable[[str], Any]
@@ -62,20 +64,26 @@ def default_cache_dir() -> Path:
 
 
 def save_npz(path: str | os.PathLike, state: Mapping[str, np.ndarray]) -> None:
-    """Write ``state`` to ``path`` with ``np.savez``, atomically (temporary file, then replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o644)  # mkstemp makes it 0600; a cache is not secret
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in state.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``state`` to ``path`` with ``np.savez``, atomically (:func:`atomic_write`)."""
+    atomic_write(path, lambda f: np.savez(f, **{k: np.asarray(v) for k, v in state.items()}))
+
+
+def sidecar_path(path: str | os.PathLike) -> Path:
+    """``run.weights.npz`` -> ``run.weights.json``: where a weights file's digest is kept."""
+    return Path(path).with_suffix(".json")
+
+
+def save_weights(path: str | os.PathLike, arch: str, state: Mapping[str, np.ndarray],
+                 **info: Any) -> str:
+    """Write ``state`` as an ``.npz`` that ``--weights`` takes, and beside it a JSON sidecar
+    holding its architecture and digest (:func:`shared.digest.state_digest`, the digest the
+    wire uses) plus ``info``; the sidecar is written last, so it only names a complete file.
+    Returns the digest."""
+    digest = state_digest(state)
+    save_npz(path, state)
+    body = json.dumps({"model": arch, "digest": digest, **info}, indent=2) + "\n"
+    atomic_write(sidecar_path(path), lambda f: f.write(body.encode()))
+    return digest
 
 
 def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -225,9 +233,27 @@ def _load_user_weights(arch: str, path: Path, log: Log) -> dict[str, np.ndarray]
             raise WeightsError(f"{where}: not a readable .npz: {exc}") from exc
     state = _check_state(arch, raw, where)
     digest = state_digest(state)
+    _check_sidecar(arch, path, digest, where)
     note = "the pinned ImageNet weights" if digest == PINNED_DIGESTS[arch] else "user weights"
     log(f"weights: {arch} from {path}: ok, digest {digest[:16]} ({note})")
     return state
+
+
+def _check_sidecar(arch: str, path: Path, digest: str, where: str) -> None:
+    """A weights file with a sidecar (:func:`save_weights`) must be what the sidecar says."""
+    side = sidecar_path(path)
+    if path.suffix != ".npz" or not side.is_file():
+        return
+    try:
+        meta = json.loads(side.read_text())
+        want_arch, want = meta.get("model", arch), meta["digest"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise WeightsError(f"{where}: its sidecar {side} is unreadable ({exc})") from exc
+    if want_arch != arch:
+        raise WeightsError(f"{where}: its sidecar {side} says {want_arch!r} weights, not {arch}")
+    if want != digest:
+        raise WeightsError(f"{where}: digest {digest[:16]} does not match its sidecar {side} "
+                           f"({str(want)[:16]}): the file changed after it was written")
 
 
 def load_pretrained(arch: str, weights: str | os.PathLike | None = None,
