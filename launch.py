@@ -3,7 +3,8 @@
     python launch.py --seq DIR [--out DIR] [--model alexnet3|vgg16] [--no-learning]
                      [--easy-positives] [--random-negatives] [--mode deterministic|async]
                      [--max-frames N] [--seed S] [--device auto|cpu|cuda] [--weights PATH]
-                     [--precision auto|fp32|bf16] [--threads N]
+                     [--precision auto|fp32|bf16] [--threads N] [--learner-restarts N]
+                     [--checkpoint-dir DIR] [--checkpoint-every K] [--save-weights DIR]
 
 The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
 and applies the weights it publishes between frames. With ``--no-learning`` no learner is
@@ -20,6 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from tools.supervisor import LearnerSupervisor, backoff_delay
 from tracker_proc.__main__ import add_tracker_args
 
 ROOT = Path(__file__).resolve().parent
@@ -37,6 +39,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="ablation: negative is a random other detection of the frame")
     p.add_argument("--record", metavar="FILE",
                    help="record every message crossing the wire, both directions, to FILE")
+    p.add_argument("--learner-restarts", type=int, default=3, metavar="N",
+                   help="restart a learner that dies at most N times, the i-th restart after "
+                        "BACKOFF*2^i seconds; each resumes from the newest valid checkpoint "
+                        "and the tracker reconnects (0: never; default: 3)")
+    p.add_argument("--restart-backoff", type=float, default=1.0, metavar="BACKOFF",
+                   help="seconds before the first restart, doubling (default: 1)")
+    p.add_argument("--checkpoint-dir", metavar="DIR",
+                   help="keep the learner's checkpoints in DIR (default: the run's private "
+                        "temporary folder, deleted at the end); the first learner starts fresh "
+                        "and clears DIR's ckpt-* files, restarts resume from them")
+    p.add_argument("--checkpoint-every", type=int, default=10, metavar="K",
+                   help="a checkpoint every K optimisation steps, and one on exit "
+                        "(default: 10)")
+    p.add_argument("--save-weights", metavar="DIR",
+                   help="write each sequence's refined weights to DIR/<seq>.weights.npz at its "
+                        "end, with a digest sidecar <seq>.weights.json (use with --weights)")
+    # Tests: "K:KILL" or "K:STOP" for the first learner only (learner_proc --fault-at-frame).
+    p.add_argument("--learner-fault", default="", help=argparse.SUPPRESS)
     p.add_argument("--replay", metavar="FILE",
                    help="instead of running, replay a recording against a fresh learner and a "
                         "fresh tracker; exit 0 only on an exact match (see tools/replay.py)")
@@ -101,47 +121,46 @@ def main(argv: list[str] | None = None) -> int:
             # both command lines so that a replay can re-create the run.
             meta = {"learner": learner_cmd[3:], "tracker": tracker_cmd[3:]}
             tracker_cmd += ["--record", args.record, "--record-meta", json.dumps(meta)]
-        learner = subprocess.Popen(learner_cmd, env=env)
-        tracker = subprocess.Popen([*tracker_cmd, "--endpoint", endpoint], env=env)
+        # Not in the recording's command line: they change no message, and a replay must
+        # not write checkpoints or weights anywhere.
+        ckpt = args.checkpoint_dir or f"{tmp}/checkpoints"
+        run_only = ["--checkpoint-dir", ckpt, "--checkpoint-every", str(args.checkpoint_every)]
+        if args.save_weights:
+            run_only += ["--save-weights", args.save_weights]
+        learner = LearnerSupervisor(
+            [*learner_cmd, *run_only], env, restarts=args.learner_restarts,
+            backoff=args.restart_backoff, again=["--resume"],
+            first_only=["--fault-at-frame", args.learner_fault] if args.learner_fault else [])
+        tracker_cmd += ["--endpoint", endpoint]
+        if args.learner_restarts:
+            tracker_cmd += ["--reconnect-wait", str(reconnect_wait(args))]
+        tracker = subprocess.Popen(tracker_cmd, env=env)
         try:
             rc = _supervise(tracker, learner)
         finally:
             if tracker.poll() is None:
                 tracker.kill()
                 tracker.wait()
-            _stop(learner, graceful=args.mode == "deterministic")
+            learner.stop(graceful=args.mode == "deterministic")
     return rc
 
 
-def _supervise(tracker: subprocess.Popen, learner: subprocess.Popen) -> int:
+def reconnect_wait(args: argparse.Namespace) -> float:
+    """How long the tracker waits for a restarted learner (deterministic mode): the longest
+    back-off plus a minute for the learner to start (import torch, load and check weights and
+    its checkpoint: ~5 s on an idle machine, several times that on a loaded one)."""
+    return backoff_delay(max(args.learner_restarts - 1, 0), args.restart_backoff) + 60.0
+
+
+def _supervise(tracker: subprocess.Popen, learner: LearnerSupervisor) -> int:
     """Wait for the tracker. A learner that dies first costs the sequence nothing: the tracker
-    sees its connection close and goes on with the weights it uses, without learning."""
-    told = False
+    goes on with the weights it uses, and reconnects when the learner is restarted."""
     while True:
         try:
             return tracker.wait(timeout=0.5)
         except subprocess.TimeoutExpired:
             pass
-        code = learner.poll()
-        if code is not None and code != 0 and not told:
-            print(f"[launch] the learner exited with status {code}; the tracker goes on "
-                  "without learning", file=sys.stderr)
-            told = True
-
-
-def _stop(proc: subprocess.Popen, graceful: bool) -> None:
-    """The learner exits by itself after the tracker's bye; a stopped or stuck one is killed."""
-    try:
-        proc.wait(timeout=30 if graceful else 3)
-        return
-    except subprocess.TimeoutExpired:
-        pass
-    proc.terminate()
-    try:
-        proc.wait(timeout=5)
-    except subprocess.TimeoutExpired:
-        proc.kill()  # SIGKILL also ends a SIGSTOPped process
-        proc.wait()
+        learner.poll()
 
 
 if __name__ == "__main__":

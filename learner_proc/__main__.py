@@ -46,8 +46,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--save-weights", metavar="DIR",
                    help="at the end of each sequence write its weights to DIR/<seq>.weights.npz "
                         "with a digest sidecar <seq>.weights.json (loadable with --weights)")
-    # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal when any
-    # stream's frame K arrives, before it is observed.
+    # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal once any
+    # stream's frame K is observed, before its ack (and weights it caused) are sent. The ack of
+    # K - 1 left a frame's work earlier, so the tracker's last acknowledged frame is K - 1.
     p.add_argument("--fault-at-frame", default="", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
@@ -107,9 +108,10 @@ def _inject_fault(learner, spec: str) -> None:
     observe, sig = learner.observe, getattr(signal, f"SIG{name}")
 
     def faulty(stream: str, at: int, patches):
+        report = observe(stream, at, patches)
         if at == int(frame):
             os.kill(os.getpid(), sig)
-        return observe(stream, at, patches)
+        return report
 
     learner.observe = faulty
 

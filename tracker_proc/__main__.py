@@ -57,6 +57,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stream", default="tracker-0", help="stream id announced to the learner")
     p.add_argument("--learner-timeout", type=float, default=300.0,
                    help="seconds to wait for the learner before giving up")
+    p.add_argument("--reconnect-wait", type=float, default=0.0, metavar="S",
+                   help="reconnect to a learner restarted on the same endpoint, waiting up to S "
+                        "seconds in deterministic mode (at the first frame whose weights the "
+                        "lost learner never acknowledged, and at a sequence start); async looks "
+                        "at every frame without waiting. 0 (default): a lost learner stays "
+                        "lost. launch.py sets it when it restarts learners")
     p.add_argument("--record", help="write every message this tracker sends and receives here")
     p.add_argument("--record-meta", default="{}", help=argparse.SUPPRESS)  # JSON, from launch.py
     return p.parse_args(argv)
@@ -117,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,
                                                   patch_size=spec.patch_size, norm=spec.norm),
                            mode=args.mode, lag=args.lag, timeout=args.learner_timeout,
-                           record=recorder.write if recorder else None)
+                           record=recorder.write if recorder else None,
+                           reconnect_wait=args.reconnect_wait)
     out = Path(args.out)
     reports = []
     try:

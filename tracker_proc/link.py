@@ -16,10 +16,33 @@ wherever the modes differ (:class:`DeterministicPolicy`, :class:`AsyncPolicy`):
     received, if any, are applied (older ones are discarded on arrival). The welcome is waited
     for at most ``HANDSHAKE_WAIT`` seconds and ``seq_done`` a couple of seconds, and a refusal
     is counted in :class:`LinkStats` but does not stop the tracker.
+
+A learner that is lost (it exited, or stopped answering heartbeats) leaves the link offline;
+with ``reconnect_wait`` > 0 the link reconnects to a learner restarted on the same endpoint,
+between frames, and the stream goes on with a new ``hello`` and a ``seq_start`` with ``reset``
+false, so that the restarted learner keeps the model it resumed (from its checkpoint). The two
+policies reconnect by different rules:
+
+``deterministic``
+    Nothing changes until the weights due at a frame are those of a frame the lost learner
+    never acknowledged: at that frame, ``A + lag + 1`` where ``A`` is the last frame it
+    acknowledged, the link waits up to ``reconnect_wait`` seconds for a learner that completes
+    a ZMTP handshake, says ``hello``, resends every frame after ``A`` (it keeps the frames not
+    yet acknowledged, at most ``lag + 1``), and then waits for acknowledgements as usual. So
+    the run is a pure function of its inputs and the fault: ``A`` and the state the restarted
+    learner resumed (both in ``run.json``), whatever the restart took within the wait. A
+    learner not back by then stays lost for the rest of the sequence (the weights in use are
+    kept); the next sequence's start tries again with the same wait.
+``async``
+    At every frame boundary while offline the link checks, without waiting, whether a learner
+    answers on fresh connections; once one does it says ``hello``, asks for the current
+    weights, starts the sequence again and streams the next frames (the frames in between
+    were dropped and counted).
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from collections.abc import Callable
@@ -39,6 +62,7 @@ HEARTBEAT_IVL_MS = 1000
 HEARTBEAT_TIMEOUT_MS = 5000
 QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
 HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
+LOSS_GRACE_MS = 100  # on a loss, messages already arriving on the data connection are taken in
 
 
 class LearnerError(RuntimeError):
@@ -51,15 +75,19 @@ class LearnerLost(LearnerError):
 
 @dataclass
 class LinkStats:
-    sent: int = 0
-    dropped: int = 0
+    sent: int = 0  # frames delivered to a live connection when they came
+    dropped: int = 0  # frames not delivered when they came (full async queue, learner lost)
+    resent: int = 0  # frames sent again to a restarted learner (deterministic mode)
     weights_received: int = 0
     refused: int = 0
     fetched: int = 0  # weights asked for with get_weights because they were not pushed to us
     malformed: int = 0  # messages from the learner that failed validation, dropped
     bytes_sent: int = 0  # every part of every message sent, headers included
-    lost: str = ""  # why the learner is lost, once it is
+    lost: str = ""  # why the learner was lost, the last time it was
     lost_after_frame: int | None = None  # the last frame sent before it was
+    reconnects: int = 0
+    # "lost" and "reconnected" events in order: {"event", "seq", "frame", ...} (run.json)
+    events: list[dict] = field(default_factory=list)
     # Milliseconds from taking weights off the socket to the tracker using them (applied()).
     swap_delays_ms: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
@@ -85,6 +113,7 @@ class DeterministicPolicy:
     blocking_sends = True  # a full queue waits: a dropped observation would change the results
     newest_weights_only = False  # weights_due looks up the version an ack names
     errors_fatal = True  # a refused message means the run no longer follows its inputs
+    reconnect_blocking = True  # one bounded wait, at a frame fixed by the fault (module doc)
 
     def handshake_wait(self, timeout: float) -> _Wait:
         """The wait for the welcome, given the link's ``timeout``."""
@@ -109,7 +138,7 @@ class DeterministicPolicy:
             del link._acks[f]
         for v in [v for v in link._weights if v < version]:
             del link._weights[v]
-        if version != link.model_version and version not in link._weights:
+        if (version != link.model_version or link._stale) and version not in link._weights:
             # Weights precede the ack naming them on this pipe, so these were never pushed to
             # us: we joined after they were published (another stream trained them), or they
             # were dropped on a full queue. Catch up with the learner's current weights.
@@ -133,6 +162,7 @@ class AsyncPolicy:
     blocking_sends = False  # a full queue drops the message (counted) instead of waiting
     newest_weights_only = True  # nobody waits for a given version: older weights are useless
     errors_fatal = False  # counted in the stats; the tracker goes on
+    reconnect_blocking = False  # look at every frame boundary, never wait
 
     def handshake_wait(self, timeout: float) -> _Wait:
         # Read at call time: HANDSHAKE_WAIT is a module setting (tests shorten it).
@@ -166,12 +196,14 @@ class LearnerLink:
     timeout : seconds to wait for the learner before giving up (deterministic waits, handshake)
     record : called with ``(direction, parts, seq, frame, model_version)`` for every message
         in or out, ``frame`` being the last frame sent and ``model_version`` the one in use
+    reconnect_wait : seconds to wait for a restarted learner (module docstring); 0: a lost
+        learner stays lost
     """
 
     def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
                  lag: int = 8, timeout: float = 300.0,
                  record: Callable[[str, list, str, int, int], None] | None = None,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, reconnect_wait: float = 0.0) -> None:
         if mode not in POLICIES:
             raise ValueError(f"mode must be deterministic or async, not {mode!r}")
         self.hello = hello
@@ -181,25 +213,10 @@ class LearnerLink:
         self.timeout = timeout
         self.record = record
         self.stats = LinkStats()
-        self.sock = (context or zmq.Context.instance()).socket(zmq.DEALER)
-        self.sock.setsockopt(zmq.LINGER, self.policy.linger_ms)
-        self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
-        self.sock.setsockopt(zmq.RCVHWM, 1000)
-        self.sock.setsockopt(zmq.SNDTIMEO, 1000)  # blocking sends wait in slices (_send)
-        self.sock.connect(endpoint)
-        # The pulse carries no message; its connection events tell a learner that died or
-        # stalled from one that is just busy.
-        self._pulse = (context or zmq.Context.instance()).socket(zmq.DEALER)
-        self._pulse.setsockopt(zmq.LINGER, 0)
-        self._pulse.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
-        self._pulse.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
-        self._monitor = self._pulse.get_monitor_socket(zmq.EVENT_CONNECTED
-                                                       | zmq.EVENT_DISCONNECTED)
-        self._pulse.connect(endpoint)
-        self._poller = zmq.Poller()
-        self._poller.register(self.sock, zmq.POLLIN)
-        self._poller.register(self._monitor, zmq.POLLIN)
-        self._connected = False
+        self.endpoint = endpoint
+        self.reconnect_wait = reconnect_wait
+        self._ctx = context or zmq.Context.instance()
+        self._open()
         self.seq: str | None = None
         self.frame = 0  # last frame sent
         self._model_version = 0  # version the tracker is using: see applied()
@@ -208,6 +225,14 @@ class LearnerLink:
         self._arrived: dict[int, float] = {}  # version -> perf_counter() when taken in
         self._done: P.SeqDone | None = None
         self.welcome: P.Welcome | None = None
+        self._offline = ""  # why the learner is lost, while it is
+        self._last_ack = -1  # the highest frame of this sequence acknowledged (0: seq_start)
+        # Deterministic mode: frames sent and not yet acknowledged, to resend to a restarted
+        # learner; at most lag + 1, since the tracker waits for the ack of frame f - lag.
+        self._unacked: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._gave_up = False  # deterministic: this sequence's one reconnection wait failed
+        self._fresh = False  # connections opened since the loss, not yet used
+        self._stale = False  # the version numbers in use are an earlier learner's
 
     @property
     def model_version(self) -> int:
@@ -226,8 +251,43 @@ class LearnerLink:
             self.stats.swap_delays_ms.append(1000 * (time.perf_counter() - arrived))
         self._arrived = {v: t for v, t in self._arrived.items() if v > version}
         self._model_version = version
+        self._stale = False
+
+    @property
+    def online(self) -> bool:
+        """Whether a learner is connected (False from a loss until a reconnection)."""
+        return not self._offline
 
     # ------------------------------------------------------------ plumbing
+
+    def _open(self) -> None:
+        """Fresh data and pulse connections to the endpoint (at start and to reconnect)."""
+        self.sock = self._ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, self.policy.linger_ms)
+        self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
+        self.sock.setsockopt(zmq.RCVHWM, 1000)
+        self.sock.setsockopt(zmq.SNDTIMEO, 1000)  # blocking sends wait in slices (_send)
+        self.sock.connect(self.endpoint)
+        # The pulse carries no message; its connection events tell a learner that died or
+        # stalled from one that is just busy, and a restarted one that answers (a completed
+        # ZMTP handshake) from a stopped one, whose socket still accepts connections.
+        self._pulse = self._ctx.socket(zmq.DEALER)
+        self._pulse.setsockopt(zmq.LINGER, 0)
+        self._pulse.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
+        self._pulse.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        self._monitor = self._pulse.get_monitor_socket(
+            zmq.EVENT_CONNECTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED)
+        self._pulse.connect(self.endpoint)
+        self._poller = zmq.Poller()
+        self._poller.register(self.sock, zmq.POLLIN)
+        self._poller.register(self._monitor, zmq.POLLIN)
+        self._connected = self._answered = False
+
+    def _shut(self) -> None:
+        self._pulse.disable_monitor()
+        self._monitor.close()
+        self._pulse.close()
+        self.sock.close(linger=0 if self._offline else None)
 
     def _peer_events(self) -> None:
         """Take in connection events; raise :class:`LearnerLost` once the learner is gone."""
@@ -235,18 +295,33 @@ class LearnerLink:
             event = recv_monitor_message(self._monitor)["event"]
             if event == zmq.EVENT_CONNECTED:
                 self._connected = True
-            elif event == zmq.EVENT_DISCONNECTED and self._connected:
-                self._lose("the connection to the learner closed (it exited, or answered no "
-                           f"heartbeat for {HEARTBEAT_TIMEOUT_MS / 1000:.0f} s)")
-        if self.stats.lost:
-            raise LearnerLost(self.stats.lost)
+            elif event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+                self._answered = True
+            elif event == zmq.EVENT_DISCONNECTED:
+                if self._connected and not self._offline:
+                    self._lose("the connection to the learner closed (it exited, or answered "
+                               f"no heartbeat for {HEARTBEAT_TIMEOUT_MS / 1000:.0f} s)")
+                self._connected = self._answered = False
+        if self._offline:
+            raise LearnerLost(self._offline)
 
     def _lose(self, why: str) -> None:
-        if not self.stats.lost:
-            self.stats.lost, self.stats.lost_after_frame = why, self.frame
-            print(f"[tracker] learner lost after frame {self.frame} of {self.seq!r}: {why}; "
-                  "tracking goes on with the weights in use, without learning",
-                  file=sys.stderr, flush=True)
+        if self._offline:
+            return
+        # What the learner sent before it went may still be arriving on the data connection:
+        # take it in, so that the last acknowledged frame is what the learner did acknowledge.
+        while self.sock.poll(LOSS_GRACE_MS):
+            self._take(self.sock.recv_multipart(copy=False))
+        self._offline = why
+        self.stats.lost, self.stats.lost_after_frame = why, self.frame
+        self.stats.events.append({"event": "lost", "seq": self.seq or "", "frame": self.frame,
+                                  "acked": self._last_ack, "why": why})
+        self._fresh = False
+        then = ("will wait for a restarted one" if self.reconnect_wait
+                else "without learning")
+        print(f"[tracker] learner lost after frame {self.frame} of {self.seq!r} (frame "
+              f"{self._last_ack} was the last acknowledged): {why}; tracking goes on with the "
+              f"weights in use, {then}", file=sys.stderr, flush=True)
 
     def _send(self, msg: P.Message, block: bool = True) -> bool:
         parts = P.encode(msg)
@@ -269,14 +344,18 @@ class LearnerLink:
 
     def _receive(self, timeout_ms: int) -> bool:
         """Take in one message if one arrives within ``timeout_ms``; returns whether one did."""
-        if self.stats.lost:
-            raise LearnerLost(self.stats.lost)
+        if self._offline:
+            raise LearnerLost(self._offline)
         ready = dict(self._poller.poll(timeout_ms))
         if self._monitor in ready:
             self._peer_events()
         if self.sock not in ready:
             return False
-        parts = self.sock.recv_multipart(copy=False)
+        self._take(self.sock.recv_multipart(copy=False))
+        return True
+
+    def _take(self, parts: list) -> None:
+        """Record, decode and act on one message from the learner."""
         if self.record:
             self.record("in", parts, self.seq or "", self.frame, self.model_version)
         try:
@@ -287,7 +366,7 @@ class LearnerLink:
             self.stats.malformed += 1
             print(f"[tracker] dropped a malformed message from the learner: {exc}",
                   file=sys.stderr, flush=True)
-            return True
+            return
         if isinstance(msg, P.Weights):
             self.stats.weights_received += 1
             if msg.model != self.hello.model:
@@ -300,6 +379,9 @@ class LearnerLink:
         elif isinstance(msg, P.Ack):
             if msg.seq == self.seq:
                 self._acks[msg.frame] = msg.model_version
+                self._last_ack = max(self._last_ack, msg.frame)
+                for f in [f for f in self._unacked if f <= msg.frame]:
+                    del self._unacked[f]
         elif isinstance(msg, P.SeqDone):
             self._done = msg
         elif isinstance(msg, P.Welcome):
@@ -310,7 +392,6 @@ class LearnerLink:
             if self.policy.errors_fatal:
                 raise LearnerError(f"the learner refused {msg.about or 'a message'}: "
                                    f"{msg.message}")
-        return True
 
     def _wait(self, ready: Callable[[], bool], what: str, within: _Wait | None = None) -> bool:
         """Take in messages until ``ready()``, for at most ``within.limit`` seconds (default:
@@ -328,8 +409,89 @@ class LearnerLink:
         return True
 
     def _drain(self) -> None:
-        while self._receive(0):
+        """Take in whatever has arrived; nothing while offline (what was taken in stays)."""
+        while not self._offline and self._receive(0):
             pass
+
+    def _try_reconnect(self, frame: int) -> bool:
+        """Reconnect to a restarted learner by the policy's rule (module docstring); returns
+        whether the link is online again. ``frame``: the frame boundary it happens at."""
+        if not self.reconnect_wait or self._gave_up:
+            return False
+        if not self._fresh:  # the dead learner's connections go; new ones retry by themselves
+            self._shut()
+            self._open()
+            self._fresh = True
+        blocking = self.policy.reconnect_blocking
+        deadline = time.monotonic() + (self.reconnect_wait if blocking else 0.0)
+        while not self._answered:
+            with contextlib.suppress(LearnerLost):  # offline until the handshake is redone
+                self._peer_events()
+            left = deadline - time.monotonic()
+            if self._answered:
+                break
+            if left <= 0:
+                if blocking:
+                    self._give_up(f"no learner answered within {self.reconnect_wait:.0f} s")
+                return False
+            self._monitor.poll(int(min(left, 1.0) * 1000) + 1)
+        acked, resend = self._last_ack, sorted(self._unacked)
+        self._offline, self._fresh = "", False
+        self._acks, self._weights, self._arrived = {}, {}, {}
+        self._stale = True  # versions continue from the checkpoint: numbers may repeat
+        self.welcome, errors = None, len(self.stats.errors)
+        try:
+            self._send(self.hello, block=blocking)
+            if blocking:
+                left = max(deadline - time.monotonic(), 1.0)
+                self._wait(lambda: self.welcome is not None or len(self.stats.errors) > errors,
+                           "welcome", _Wait(left, required=False))
+                if self.welcome is None:
+                    self._give_up("the restarted learner sent no welcome"
+                                  + (f" ({self.stats.errors[-1]})"
+                                     if len(self.stats.errors) > errors else ""))
+                    return False
+            else:  # async: the current weights now, not at the next step's push
+                self._send(P.GetWeights(stream=self.hello.stream), block=False)
+            if self.seq is not None:
+                self._send(P.SeqStart(stream=self.hello.stream, seq=self.seq, reset=False),
+                           block=blocking)
+                if blocking:
+                    self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start",
+                               _Wait(max(deadline - time.monotonic(), 1.0), required=True))
+                    for f in resend:  # the frames the lost learner never acknowledged
+                        boxes, patches = self._unacked[f]
+                        self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=f,
+                                           boxes=boxes, patches=patches))
+                        self.stats.resent += 1
+        except LearnerLost:
+            self._give_up("the restarted learner was lost during the handshake")
+            return False
+        except LearnerError as exc:
+            if not blocking:
+                return False
+            self._give_up(str(exc))
+            return False
+        self.stats.reconnects += 1
+        event = {"event": "reconnected", "seq": self.seq or "", "frame": frame,
+                 "resent_from": resend[0] if resend else None,
+                 "model_version": self.welcome.model_version if self.welcome else None,
+                 "digest": self.welcome.digest if self.welcome else ""}
+        self.stats.events.append(event)
+        print(f"[tracker] reconnected to a restarted learner at frame {frame} of {self.seq!r}"
+              + (f": its version {event['model_version']}, digest {event['digest'][:16]}"
+                 if self.welcome else "")
+              + (f"; frames {resend[0]}..{resend[-1]} after the last acknowledged ({acked}) "
+                 "sent again" if resend else ""), file=sys.stderr, flush=True)
+        return True
+
+    def _give_up(self, why: str) -> None:
+        """Deterministic mode: no reconnection for the rest of this sequence."""
+        if not self._offline:
+            self._offline = why
+        self._gave_up, self._unacked = True, {}
+        print(f"[tracker] no reconnection in {self.seq!r}: {why}; the rest of the sequence "
+              "goes on without learning", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------ protocol
 
@@ -360,10 +522,16 @@ class LearnerLink:
         return self.welcome
 
     # Each call below survives the learner's loss: from then on the link is offline, frames are
-    # counted as dropped, no weights are due and no summary comes (stats.lost says why).
+    # counted as dropped, no weights are due and no summary comes (stats.lost says why), until
+    # a reconnection (_try_reconnect).
 
     def start_sequence(self, seq: str, reset: bool = True) -> None:
+        self._gave_up, self._unacked = False, {}
+        if self._offline:  # a sequence boundary: outside any sequence, a new session
+            self.seq = None
+            self._try_reconnect(0)
         self.seq, self._acks, self._done, self.frame = seq, {}, None, 0
+        self._last_ack = -1
         try:
             self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
                        block=self.policy.blocking_sends)
@@ -377,10 +545,12 @@ class LearnerLink:
         """Stream one frame's patches; returns False when it was dropped (async mode, a full
         queue; any mode, the learner lost)."""
         self.frame = frame
+        if self.policy.reconnect_blocking and self.reconnect_wait and not self._gave_up:
+            self._unacked[frame] = (boxes, patches)  # until acknowledged (a restart resends)
         try:
-            ok = self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame,
-                                    boxes=boxes, patches=patches),
-                            block=self.policy.blocking_sends)
+            ok = not self._offline and self._send(
+                P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame, boxes=boxes,
+                        patches=patches), block=self.policy.blocking_sends)
         except LearnerLost:
             ok = False
         if ok:
@@ -394,7 +564,16 @@ class LearnerLink:
 
         Deterministic: blocks until frame ``frame - lag`` (or the sequence start) is
         acknowledged and returns the version named there. Async: the newest weights received.
+        A lost learner is reconnected to here, by the policy's rule (module docstring).
         """
+        if self._offline and not self.policy.reconnect_blocking:
+            self._try_reconnect(frame)
+        try:
+            return self.policy.weights_due(self, frame)
+        except LearnerLost:
+            # Deterministic: the ack due was never received (acks in hand were used first).
+            if not self.policy.reconnect_blocking or not self._try_reconnect(frame):
+                return None
         try:
             return self.policy.weights_due(self, frame)
         except LearnerLost:
@@ -415,12 +594,9 @@ class LearnerLink:
 
     def close(self) -> None:
         try:
-            if not self.stats.lost:
+            if not self._offline:
                 self._send(P.Bye(stream=self.hello.stream), block=False)
         except LearnerLost:
             pass
         finally:
-            self._pulse.disable_monitor()
-            self._monitor.close()
-            self._pulse.close()
-            self.sock.close()
+            self._shut()

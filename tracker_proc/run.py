@@ -35,11 +35,17 @@ class SequenceReport:
     swaps: list[dict] = field(default_factory=list)  # weights applied: frame, version, digest
     sent: int = 0
     dropped: int = 0
-    learner: dict | None = None  # the learner's seq_done summary
+    resent: int = 0  # frames sent again to a restarted learner
+    learner: dict | None = None  # the learner's seq_done summary (the last learner's)
     # When the learner was lost (died or stalled): the last frame of this sequence it was sent
     # (0: lost before the sequence began), and why. Tracking went on with the weights in use.
     learning_stopped_at: int | None = None
     learner_lost: str = ""
+    # The frame from which a restarted learner's weights were due (0: from the start), and
+    # every loss and reconnection of the sequence in order (tracker_proc.link.LinkStats.events:
+    # a loss names the last frame acknowledged, "acked"; a reconnection the state resumed).
+    learning_resumed_at: int | None = None
+    learner_events: list[dict] = field(default_factory=list)
     precision: str = "fp32"  # what the tracker's CNN computed in
     # Timing, machine-dependent (never compared between runs): mean milliseconds per frame of
     # each stage; percentiles of each frame's own time (waits for the learner left out), with
@@ -73,10 +79,11 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
     if link:
         link.applied(describer.version)  # 0: reset to the pretrained weights
+        events0 = len(link.stats.events)
         link.start_sequence(seq.name, reset=True)
-        sent0, dropped0 = link.stats.sent, link.stats.dropped
+        sent0, dropped0, resent0 = link.stats.sent, link.stats.dropped, link.stats.resent
         bytes0, delays0 = link.stats.bytes_sent, len(link.stats.swap_delays_ms)
-        lost_before = bool(link.stats.lost)
+        lost_before = not link.online
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     watch = Stopwatch(waits=("learner_wait",))
     start = time.perf_counter()
@@ -126,11 +133,18 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
+        report.resent = link.stats.resent - resent0
         report.wire_bytes = link.stats.bytes_sent - bytes0
         report.swap_delay_ms = [round(d, 3) for d in link.stats.swap_delays_ms[delays0:]]
-        if link.stats.lost:
-            report.learner_lost = link.stats.lost
-            report.learning_stopped_at = 0 if lost_before else link.stats.lost_after_frame
+        report.learner_events = link.stats.events[events0:]
+        lost = [e for e in report.learner_events if e["event"] == "lost"]
+        resumed = [e for e in report.learner_events if e["event"] == "reconnected"]
+        if lost_before:
+            report.learner_lost, report.learning_stopped_at = link.stats.lost, 0
+        elif lost:
+            report.learner_lost, report.learning_stopped_at = lost[0]["why"], lost[0]["frame"]
+        if resumed:
+            report.learning_resumed_at = resumed[0]["frame"]
     timing = watch.summary()
     report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
     rows = tracker.results()
