@@ -32,7 +32,7 @@ def runs(tmp_path_factory) -> tuple[Path, Path, str]:
     whole, faulted = tmp_path_factory.mktemp("whole"), tmp_path_factory.mktemp("faulted")
     launch("--seq", str(seq), "--out", str(whole), *FLAGS)
     proc = launch("--seq", str(seq), "--out", str(faulted), *FLAGS,
-                  "--learner-fault", f"{FAULT}:KILL")
+                  "--learner-fault", f"{FAULT}:KILL", "--save-weights", str(faulted / "w"))
     return whole, faulted, proc.stderr
 
 
@@ -97,6 +97,14 @@ def test_results_complete_and_identical_up_to_the_fault(runs):
     assert [s for s in report["swaps"] if s["frame"] <= upto] == \
         [s for s in base["swaps"] if s["frame"] <= upto]
     assert rows(faulted, FAULT - 1) == rows(whole, FAULT - 1) and rows(whole, FAULT - 1)
+
+
+def test_saved_weights_are_the_sequence_end_state_and_load(runs):
+    _, faulted, _ = runs
+    path = faulted / "w" / f"{SEQ_ARGS['name']}.weights.npz"
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert meta["version"] == run_json(faulted)["learner"]["model_version"]
+    assert state_digest(load_pretrained("alexnet3", path, log=print)) == meta["digest"]
 
 
 def test_backoff_doubles():

@@ -568,16 +568,17 @@ class LearnerLink:
         """
         if self._offline and not self.policy.reconnect_blocking:
             self._try_reconnect(frame)
-        try:
-            return self.policy.weights_due(self, frame)
-        except LearnerLost:
-            # Deterministic: the ack due was never received (acks in hand were used first).
-            if not self.policy.reconnect_blocking or not self._try_reconnect(frame):
+        # Deterministic: what arrived before the loss is used first (noticing the loss takes
+        # in what was arriving, so once more); only what never came needs a new learner.
+        for attempt in ("as usual", "with what arrived", "reconnected"):
+            if attempt == "reconnected" and not (self.policy.reconnect_blocking
+                                                 and self._try_reconnect(frame)):
                 return None
-        try:
-            return self.policy.weights_due(self, frame)
-        except LearnerLost:
-            return None
+            try:
+                return self.policy.weights_due(self, frame)
+            except LearnerLost:
+                pass
+        return None
 
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
         """Close the sequence; returns the learner's summary, or None if it did not come in
