@@ -8,7 +8,8 @@
 
 The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
 and applies the weights it publishes between frames. With ``--no-learning`` no learner is
-started and the pretrained descriptor is used throughout.
+started and the pretrained descriptor is used throughout. A learner that dies is restarted
+(:mod:`tools.supervisor`) from its newest checkpoint, and the tracker reconnects to it.
 """
 
 from __future__ import annotations
