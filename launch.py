@@ -1,9 +1,12 @@
-"""Run DELTA on MOTChallenge sequences: a tracker process and a learner process, side by side.
+"""Run DELTA on MOTChallenge sequences or videos: a tracker and a learner process, side by side.
 
-    python launch.py --seq DIR [--out DIR] [--model alexnet3|vgg16] [--no-learning]
+    python launch.py --seq DIR | --video FILE | --camera N [--det FILE] [--out DIR]
+                     [--model alexnet3|vgg16] [--no-learning]
                      [--easy-positives] [--random-negatives] [--mode deterministic|async]
                      [--max-frames N] [--seed S] [--device auto|cpu|cuda] [--weights PATH]
                      [--precision auto|fp32|bf16] [--threads N]
+                     [--detector motion|hog|torchvision] [--save-video PATH.mp4]
+                     [--save-frames DIR] [--plots]
 
 The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
 and applies the weights it publishes between frames. With ``--no-learning`` no learner is
@@ -15,12 +18,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 from tracker_proc.__main__ import add_tracker_args
+from tracker_proc.sinks import LEARNER_TRACE, add_output_args, output_flags, preflight
+from tracker_proc.video import add_video_args, check_video_args, video_flags
 
 ROOT = Path(__file__).resolve().parent
 
@@ -40,9 +46,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--replay", metavar="FILE",
                    help="instead of running, replay a recording against a fresh learner and a "
                         "fresh tracker; exit 0 only on an exact match (see tools/replay.py)")
+    add_video_args(p)
+    add_output_args(p)
     args = p.parse_args(argv)
-    if not args.seq and not args.replay:
-        p.error("--seq is required (or --replay FILE)")
+    if not args.seq and not args.replay and not args.video and args.camera is None:
+        p.error("--seq, --video or --camera is required (or --replay FILE)")
+    if problem := check_video_args(args):
+        p.error(problem)
     if args.record and args.no_learning:
         p.error("--record: with --no-learning nothing crosses the wire")
     return args
@@ -62,24 +72,34 @@ def main(argv: list[str] | None = None) -> int:
         from tools.replay import main as replay
         return replay([args.replay, *(["--seq", *args.seq] if args.seq else [])])
     from shared.weights import WeightsError, load_pretrained
+    from tracker_proc.detector import DetectorError
     from tracker_proc.motio import MotFormatError, find_sequences
+    from tracker_proc.plots import PlotsUnavailable
 
     try:
-        find_sequences(args.seq)  # fail on a bad path before any process starts
+        find_sequences(args.seq or [])  # fail on a bad path before any process starts
         # Fetch and cache the weights once here, so the two processes never race to download.
         load_pretrained(args.model, args.weights,
                         log=lambda m: print(f"[launch] {m}", file=sys.stderr))
-    except (MotFormatError, WeightsError) as exc:
+        preflight(args, log=lambda m: print(f"[launch] {m}", file=sys.stderr))
+    except (MotFormatError, WeightsError, DetectorError, PlotsUnavailable) as exc:
         print(f"[launch] error: {exc}", file=sys.stderr)
         return 2
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    seqs = [str(Path(d).resolve()) for d in args.seq]
-    tracker_cmd = [sys.executable, "-m", "tracker_proc", "--seq", *seqs, "--out", args.out,
-                   "--mode", args.mode, "--lag", str(args.lag), *_common(args)]
+    seqs = [str(Path(d).resolve()) for d in args.seq or []]
+    tracker_cmd = [sys.executable, "-m", "tracker_proc", *(["--seq", *seqs] if seqs else []),
+                   "--out", args.out, "--mode", args.mode, "--lag", str(args.lag),
+                   *_common(args), *video_flags(args), *output_flags(args)]
     if args.max_frames is not None:
         tracker_cmd += ["--max-frames", str(args.max_frames)]
+    live = args.camera is not None
+    if live:
+        # Ctrl-C ends a camera run: the terminal's SIGINT reaches the tracker, which then writes
+        # its results; the learner (in a session of its own, out of the terminal's reach)
+        # answers its last frames, and this process waits for both.
+        signal.signal(signal.SIGINT, lambda *_: None)
     if args.no_learning:
         return subprocess.call(tracker_cmd, env=env)
 
@@ -96,12 +116,17 @@ def main(argv: list[str] | None = None) -> int:
             learner_cmd.append("--easy-positives")
         if args.random_negatives:
             learner_cmd.append("--random-negatives")
+        if args.plots:  # triplets per frame, for the plots
+            trace = str(Path(args.out, LEARNER_TRACE).resolve())
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            learner_cmd += ["--trace", trace]
+            tracker_cmd += ["--learner-trace", trace]
         if args.record:
             # The tracker's socket sees every message in both directions: it records, with
             # both command lines so that a replay can re-create the run.
             meta = {"learner": learner_cmd[3:], "tracker": tracker_cmd[3:]}
             tracker_cmd += ["--record", args.record, "--record-meta", json.dumps(meta)]
-        learner = subprocess.Popen(learner_cmd, env=env)
+        learner = subprocess.Popen(learner_cmd, env=env, start_new_session=live)
         tracker = subprocess.Popen([*tracker_cmd, "--endpoint", endpoint], env=env)
         try:
             rc = _supervise(tracker, learner)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -31,6 +32,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
     p.add_argument("--stream-timeout", type=float, default=600.0,
                    help="seconds of silence after which a stream is dropped")
+    p.add_argument("--trace", metavar="FILE",
+                   help="write one JSON line per observed frame (stream, seq, frame, triplets, "
+                        "loss) to FILE, for plots")
     # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal when any
     # stream's frame K arrives, before it is observed.
     p.add_argument("--fault-at-frame", default="", help=argparse.SUPPRESS)
@@ -58,10 +62,25 @@ def main(argv: list[str] | None = None) -> int:
                             train_threads=args.train_threads)
     if args.fault_at_frame:
         _inject_fault(learner, args.fault_at_frame)
+    trace = open(args.trace, "w") if args.trace else None  # noqa: SIM115 - open while serving
     server = LearnerServer(learner, args.endpoint, once=args.once,
-                           stream_timeout=args.stream_timeout)
-    server.serve()
+                           stream_timeout=args.stream_timeout,
+                           trace=_trace_writer(trace) if trace else None)
+    try:
+        server.serve()
+    finally:
+        if trace:
+            trace.close()
     return 0
+
+
+def _trace_writer(fh):
+    """One JSON line per frame, flushed: a reader at ``seq_done`` finds every frame's line."""
+    def write(stream: str, seq: str, frame: int, report) -> None:
+        fh.write(json.dumps({"stream": stream, "seq": seq, "frame": frame,
+                             "triplets": report.triplets, "loss": report.loss}) + "\n")
+        fh.flush()
+    return write
 
 
 def _inject_fault(learner, spec: str) -> None:

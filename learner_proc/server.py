@@ -57,12 +57,16 @@ class LearnerServer:
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
     once : exit after the last stream says bye (how ``launch.py`` runs it)
     stream_timeout : seconds of silence after which a stream is dropped
+    trace : called with ``(stream, seq, frame, StepReport)`` after each observed frame (what
+        ``--trace`` writes for plots); it sees, never changes
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
                  stream_timeout: float = 600.0, log: LOG = _stderr,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None,
+                 trace: Callable[..., None] | None = None) -> None:
         self.learner = learner
+        self.trace = trace
         self.spec = arch_spec(learner.arch)
         self.once = once
         self.stream_timeout = stream_timeout
@@ -273,6 +277,8 @@ class LearnerServer:
         s.last_frame = msg.frame
         if s.hello.learn:
             report = self.learner.observe(s.hello.stream, msg.frame, msg.patches)
+            if self.trace:
+                self.trace(s.hello.stream, msg.seq, msg.frame, report)
             if report.trained:
                 self.publish(s.hello.stream, msg.seq, msg.frame)
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=msg.frame,

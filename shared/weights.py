@@ -141,20 +141,28 @@ def read_pth(path: Path, where: str) -> dict[str, Any]:
     return out
 
 
-def _fetch_torchvision(arch: str, workdir: Path) -> dict[str, Any]:
+def download_torchvision_file(url: str, workdir: Path) -> Path:
+    """Download one of torchvision's weight files into ``workdir``, checked against the sha256
+    prefix in its name (``<name>-<prefix>.pth``), within a bounded network timeout."""
     import torch.hub
-    import torchvision.models
 
-    url = torchvision.models.get_model_weights(arch_spec(arch).torchvision).IMAGENET1K_V1.url
     filename = url.rsplit("/", 1)[-1]
-    hash_prefix = filename.rsplit("-", 1)[-1].split(".", 1)[0]  # "<name>-<sha256 prefix>.pth"
+    hash_prefix = filename.rsplit("-", 1)[-1].split(".", 1)[0]
     old_timeout = socket.getdefaulttimeout()  # torch.hub connects without a timeout: bound it
     socket.setdefaulttimeout(old_timeout or _NET_TIMEOUT_S)
     try:
         torch.hub.download_url_to_file(url, str(workdir / filename), hash_prefix, progress=False)
     finally:
         socket.setdefaulttimeout(old_timeout)
-    return read_pth(workdir / filename, filename)
+    return workdir / filename
+
+
+def _fetch_torchvision(arch: str, workdir: Path) -> dict[str, Any]:
+    import torchvision.models
+
+    url = torchvision.models.get_model_weights(arch_spec(arch).torchvision).IMAGENET1K_V1.url
+    path = download_torchvision_file(url, workdir)
+    return read_pth(path, path.name)
 
 
 def _pip_download(workdir: Path) -> Path:

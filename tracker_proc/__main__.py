@@ -11,6 +11,8 @@ from pathlib import Path
 from shared.archs import ARCHS
 from shared.config import TrackerConfig
 from shared.runtime import PRECISIONS, configure_torch, float_platform, resolve_precision
+from tracker_proc.sinks import add_output_args
+from tracker_proc.video import add_video_args, check_video_args
 
 
 def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> None:
@@ -51,7 +53,9 @@ def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> N
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m tracker_proc", description=__doc__)
-    add_tracker_args(p)
+    add_tracker_args(p, seq_required=False)
+    add_video_args(p)
+    add_output_args(p)
     p.add_argument("--endpoint", help="learner endpoint; without it the tracker runs alone "
                                       "with the pretrained descriptor")
     p.add_argument("--stream", default="tracker-0", help="stream id announced to the learner")
@@ -59,7 +63,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="seconds to wait for the learner before giving up")
     p.add_argument("--record", help="write every message this tracker sends and receives here")
     p.add_argument("--record-meta", default="{}", help=argparse.SUPPRESS)  # JSON, from launch.py
-    return p.parse_args(argv)
+    p.add_argument("--learner-trace", help=argparse.SUPPRESS)  # for --plots, from launch.py
+    args = p.parse_args(argv)
+    if not args.seq and not args.video and args.camera is None:
+        p.error("give --seq, --video or --camera")
+    if problem := check_video_args(args):
+        p.error(problem)
+    return args
 
 
 def summary_line(report) -> str:
@@ -90,19 +100,29 @@ def main(argv: list[str] | None = None) -> int:
     from shared.archs import arch_spec
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
+    from tracker_proc.detector import DetectorError
     from tracker_proc.link import LearnerError, LearnerLink
     from tracker_proc.motio import MotFormatError, find_sequences, load_sequence
+    from tracker_proc.plots import PlotsUnavailable
     from tracker_proc.run import track_sequence
+    from tracker_proc.sinks import make_sinks
+    from tracker_proc.video import open_videos
 
     def log(msg: str) -> None:
         print(f"[tracker] {msg}", file=sys.stderr, flush=True)
 
     try:
-        seq_dirs = find_sequences(args.seq)
+        seq_dirs = find_sequences(args.seq) if args.seq else []
         state = load_pretrained(args.model, args.weights, log=log)
+        # Opening a source builds its detector: a missing one fails here, before tracking.
+        openers = [lambda d=d: load_sequence(d) for d in seq_dirs] + \
+            open_videos(args, str(device), log)
     except (MotFormatError, WeightsError) as exc:
         log(f"error: {exc}")
         return 2
+    if (args.video or args.camera is not None) and not args.det:
+        import cv2  # the detector's OpenCV calls keep to this process's share of the cores
+        cv2.setNumThreads(torch_threads())
     log(f"precision: {precision} ({why}), device {device}, {torch_threads()} torch threads")
     describer = HotSwapDescriber(args.model, state, device, precision)
     spec = arch_spec(args.model)
@@ -123,15 +143,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if link:
             link.connect()
-        for seq_dir in seq_dirs:
-            seq = load_sequence(seq_dir)
-            report = track_sequence(seq, describer, out, config=TrackerConfig(), link=link,
-                                    max_frames=args.max_frames)
+        for open_seq in openers:
+            seq = open_seq()
+            try:
+                sinks = make_sinks(args, seq, out, several=len(openers) > 1,
+                                   trace=Path(args.learner_trace) if args.learner_trace else None,
+                                   stream=args.stream)
+                report = track_sequence(seq, describer, out, config=TrackerConfig(), link=link,
+                                        max_frames=args.max_frames, sinks=sinks)
+            finally:
+                if hasattr(seq, "close"):
+                    seq.close()
             reports.append(report)
             if recorder:
                 recorder.result(seq.name, report.frames, describer.version, Path(report.results))
             print(summary_line(report), flush=True)
-    except MotFormatError as exc:
+    except (MotFormatError, DetectorError, PlotsUnavailable) as exc:
         log(f"error: {exc}")
         return 2
     except LearnerError as exc:

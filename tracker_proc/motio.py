@@ -62,6 +62,18 @@ def read_mot_file(path: str | os.PathLike, min_cols: int = 6) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64)
 
 
+def detections_by_frame(rows: np.ndarray) -> dict[int, np.ndarray]:
+    """Detection rows (:func:`read_mot_file`) grouped as frame -> ``(N, 5)`` array of
+    ``x, y, w, h, score``, each frame's rows in file order."""
+    detections: dict[int, np.ndarray] = {}
+    if len(rows):
+        rows = rows[np.argsort(rows[:, 0], kind="stable")]
+        frames = rows[:, 0].astype(int)
+        for f in np.unique(frames):
+            detections[int(f)] = rows[frames == f][:, [2, 3, 4, 5, 6]].copy()
+    return detections
+
+
 def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
     """Write tracker output as ``frame,id,x,y,w,h,1,-1,-1,-1`` lines, atomically.
 
@@ -198,14 +210,7 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
             raise MotFormatError(f"{im_dir}: no images")
         info.im_ext = images[0].suffix
         info.length = len(images)
-    rows = read_mot_file(det_path)
-    detections: dict[int, np.ndarray] = {}
-    if len(rows):
-        order = np.argsort(rows[:, 0], kind="stable")
-        rows = rows[order]
-        frames = rows[:, 0].astype(int)
-        for f in np.unique(frames):
-            detections[int(f)] = rows[frames == f][:, [2, 3, 4, 5, 6]].copy()
+    detections = detections_by_frame(read_mot_file(det_path))
     gt = root / "gt" / "gt.txt"
     return Sequence(root=root, info=info, detections=detections,
                     gt_path=gt if gt.is_file() else None)

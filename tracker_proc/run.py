@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
+import sys
 import time
+from collections.abc import Sequence as Seq
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -13,6 +17,7 @@ from tqdm import tqdm
 from shared.archs import arch_spec
 from shared.config import TrackerConfig
 from tracker_proc.describer import HotSwapDescriber
+from tracker_proc.draw import FrameView
 from tracker_proc.link import LearnerLink
 from tracker_proc.metrics import evaluate
 from tracker_proc.motio import Sequence, read_mot_file, write_results
@@ -58,12 +63,19 @@ class SequenceReport:
 def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                    config: TrackerConfig | None = None, link: LearnerLink | None = None,
                    max_frames: int | None = None, progress: bool | None = None,
+                   sinks: Seq = (),
                    ) -> SequenceReport:
     """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
     when the sequence has ground truth, and ``.run.json``).
 
     If a frame cannot be read, the rows tracked so far go to ``<name>.partial.txt`` before the
-    error propagates, so no finished work is lost.
+    error propagates, so no finished work is lost. A source whose ``read_frame`` returns None
+    has ended (a video); a live one (``seq.live``, a camera) also ends on Ctrl-C, with its
+    results written as for any other end.
+
+    ``sinks`` get every tracked frame (``on_frame(FrameView)``, :mod:`tracker_proc.draw`) and,
+    once the files are written, ``close(report)`` (``close(None)`` when the run failed). They
+    only look: nothing they do changes the results.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     patch_size = arch_spec(describer.arch).patch_size
@@ -79,15 +91,23 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         lost_before = bool(link.stats.lost)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     watch = Stopwatch(waits=("learner_wait",))
+    # A built-in detector (video, camera) is a stage of its own; a det.txt lookup is not timed.
+    detect = (lambda: watch("detect")) if getattr(seq, "detects", False) \
+        else contextlib.nullcontext
+    base_version = None  # the weights of the sequence's reset: steps are counted from them
     start = time.perf_counter()
     try:
         # disable=None: a bar on a terminal, silence in logs and pipes.
-        bar = tqdm(range(1, n_frames + 1), desc=seq.name, unit="frame", leave=False,
+        bar = tqdm(itertools.islice(itertools.count(1), n_frames), desc=seq.name, unit="frame",
+                   total=n_frames if n_frames < sys.maxsize else None, leave=False,
                    disable=None if progress is None else not progress)
         for frame in bar:
             with watch("decode"):
                 image = seq.read_frame(frame)
-            dets = seq.frame_detections(frame)
+            if image is None:  # the stream ended (a video's frame count is an estimate)
+                break
+            with detect():
+                dets = seq.frame_detections(frame)
             with watch("crop"):
                 patches, kept = crop_patches(image, dets, patch_size)
             boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
@@ -100,6 +120,8 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                 with watch("learner_wait"):  # deterministic: the ack of frame - lag
                     weights = link.weights_due(frame)
                 if weights is not None:
+                    if base_version is None:
+                        base_version = weights.version
                     with watch("swap"):  # the new weights in use: loaded into the spare, exchanged
                         swapped = describer.swap(weights.tensors, weights.version,
                                                  weights.digest)
@@ -113,11 +135,28 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("describe"):
                 descriptors = describer.describe(patches)
             with watch("associate"):
-                tracker.update(frame, boxes, descriptors, patches)
+                ids = tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame
+            steps = describer.version - (base_version or describer.version)
+            fps = frame / max(time.perf_counter() - start, 1e-9)
+            if sinks:
+                with watch("draw"):
+                    view = FrameView(frame, image, boxes, ids,
+                                     np.asarray(getattr(tracker, "last_costs", ())), fps,
+                                     describer.version, steps)
+                    for sink in sinks:
+                        sink.on_frame(view)
+            if not bar.disable:
+                bar.set_postfix(fps=f"{fps:.1f}", steps=steps, refresh=False)
             watch.lap(marked=swapped)
+    except KeyboardInterrupt:
+        if not getattr(seq, "live", False):
+            _failed(out_dir, seq, tracker, sinks)
+            raise
+        print(f"[tracker] {seq.name}: stopped after frame {report.frames}", file=sys.stderr,
+              flush=True)
     except BaseException:
-        write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
+        _failed(out_dir, seq, tracker, sinks)
         raise
     # The tracker's own throughput: the learner's summary may take a moment more.
     report.seconds = time.perf_counter() - start
@@ -145,4 +184,14 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
         (out_dir / f"{seq.name}.metrics.json").write_text(json.dumps(report.metrics, indent=2)
                                                           + "\n")
     (out_dir / f"{seq.name}.run.json").write_text(json.dumps(asdict(report), indent=2) + "\n")
+    for sink in sinks:
+        sink.close(report)
     return report
+
+
+def _failed(out_dir: Path, seq, tracker: Tracker, sinks: Seq) -> None:
+    """Keep what a failed run tracked: the rows in ``<name>.partial.txt``, the sinks closed."""
+    write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
+    for sink in sinks:
+        with contextlib.suppress(Exception):  # the run's own error is the one to report
+            sink.close(None)

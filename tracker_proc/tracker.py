@@ -29,6 +29,7 @@ class Tracker:
         self.live: list[Track] = []
         self.ended: list[Track] = []
         self._next_id = 1
+        self.last_costs = np.zeros(0)  # cosine cost of each match of the last update
 
     def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
                patches: np.ndarray) -> list[int]:
@@ -36,6 +37,8 @@ class Tracker:
         tracks = np.stack([t.descriptor for t in self.live]) if self.live else np.zeros((0, 0))
         cost = cosine_distance_np(tracks, descriptors, normalize=True)
         matches, unmatched_tracks, unmatched_dets = min_cost_matching(cost, self.config.max_cost)
+        # For plots of how the descriptor's distances move; read only, never fed back.
+        self.last_costs = np.array([cost[t, d] for t, d in matches], dtype=np.float64)
         ids = [0] * len(boxes)
         for t, d in matches:
             track = self.live[t]

@@ -1,0 +1,90 @@
+"""The experiments grid: cells, markers, reruns, the table; a 2-cell grid on Ray."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.synth import make_sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("experiments", ROOT / "benchmarks" /
+                                               "experiments.py")
+E = importlib.util.module_from_spec(_spec)
+sys.modules["experiments"] = E  # dataclasses look their module up
+_spec.loader.exec_module(E)
+
+
+def _fake_launch(tmp_path, fail_once: set[int]):
+    """A run_cell stand-in's launch.py: writes a run.json, or fails for seeds in fail_once."""
+    def call(cmd, stdout, **_):
+        out = Path(cmd[cmd.index("--out") + 1])
+        seed = int(cmd[cmd.index("--seed") + 1])
+        if seed in fail_once:
+            fail_once.discard(seed)
+            stdout.write("boom\n")
+            return 3
+        name = Path(cmd[cmd.index("--seq") + 1]).name
+        (out / f"{name}.run.json").write_text(json.dumps(
+            {"fps": 10.0 + seed, "metrics": {"MOTA": 50.0 + seed, "IDF1": 40.0, "HOTA": 30.0,
+                                             "IDSW": 7 + seed}}))
+        return 0
+    return call
+
+
+def test_failed_cell_is_reported_and_only_it_reruns(tmp_path, monkeypatch, capsys):
+    seq = make_sequence(tmp_path / "data", num_frames=3)
+    calls = []
+    fail = {1}
+    fake = _fake_launch(tmp_path, fail)
+    monkeypatch.setattr(E.subprocess, "call", lambda cmd, **kw: calls.append(cmd) or
+                        fake(cmd, **kw))
+    argv = ["--seq", str(seq), "--out", str(tmp_path / "grid"), "--variants", "delta",
+            "--seeds", "0", "1", "2", "--no-ray"]
+    assert E.main(argv) == 1  # one cell failed
+    err = capsys.readouterr().err
+    assert "FAILED" in err and "seed1" in err and len(calls) == 3
+    cell_dir = tmp_path / "grid" / "cells" / "SYNTH-01" / "alexnet3" / "delta"
+    assert (cell_dir / "seed1" / "FAILED").is_file() and (cell_dir / "seed0" / "DONE").is_file()
+    assert "--mode" in calls[0] and calls[0][calls[0].index("--mode") + 1] == "deterministic"
+    calls.clear()
+    assert E.main(argv) == 0
+    assert len(calls) == 1 and calls[0][calls[0].index("--seed") + 1] == "1"
+    assert not (cell_dir / "seed1" / "FAILED").exists()
+    table = (tmp_path / "grid" / "table.md").read_text()
+    # MOTA 50, 51, 52: mean 51, sample std 1; IDSW 7, 8, 9.
+    assert "| SYNTH-01 | alexnet3 | delta | 51.0 ± 1.0 | 40.0 ± 0.0 | 30.0 ± 0.0 | 8 ± 1 |" in table
+    with open(tmp_path / "grid" / "cells.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["seed"] for r in rows] == ["0", "1", "2"] and all(r["ok"] == "1" for r in rows)
+
+
+def test_axis_flags_reach_launch(tmp_path):
+    cells = E.plan(["/x/S"], ["alexnet3"], ["pretrained"],
+                   [E.parse_axis("paper=--tracker paper"), E.parse_axis("hybrid=--tracker hybrid")],
+                   [0])
+    cmds = [c.command(tmp_path, 1) for c in cells]
+    assert cmds[0][-3:] == ["--no-learning", "--tracker", "paper"]
+    assert cells[1].folder(tmp_path).parts[-3:] == ("pretrained", "hybrid", "seed0")
+
+
+def test_two_cell_grid_on_ray(tmp_path):
+    pytest.importorskip("ray", reason="Ray is the experiments extra")
+    seq = make_sequence(tmp_path / "data", num_frames=16, num_objects=3)
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "experiments.py"), "--seq", str(seq),
+           "--out", str(tmp_path / "grid"), "--variants", "pretrained", "--seeds", "0", "1",
+           "--max-frames", "14", "--cpus-per-cell", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "on Ray" in proc.stderr
+    # Deterministic: the two seeds of a run without learning agree exactly.
+    row = next(line for line in proc.stdout.splitlines() if "| pretrained |" in line)
+    assert row.count("± 0.0") >= 3 and row.endswith("| 2 |")
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert again.returncode == 0 and "2 done, 0 to run" in again.stderr

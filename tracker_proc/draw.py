@@ -1,0 +1,145 @@
+"""Annotated output: each frame's tracks drawn on the frame, to an MP4 and/or PNG files.
+
+What is drawn is what the tracker associated in that frame, live: every detection with the id of
+the track it joined or started. The results file later drops tracks shorter than
+``TrackerConfig.min_length`` (12) frames; such a track is drawn thin and without its id until its
+12th frame, so a box drawn bold is one that stays in the results.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from shared.config import TrackerConfig
+
+TRAIL = 16  # frames of trail behind each track: a second at 15 fps, short enough to stay legible
+_GOLDEN = 0.618033988749895
+FOURCC = "mp4v"  # MPEG-4 Part 2: in every OpenCV build's own encoder, no system codec needed
+
+
+@dataclass
+class FrameView:
+    """One tracked frame, as the tracker loop hands it to its sinks.
+
+    Attributes
+    ----------
+    frame : 1-based frame number
+    image : (H, W, 3) uint8 RGB
+    boxes : (M, 4) 1-based ``x, y, w, h`` of the frame's detections that were described
+    ids : (M,) track id each of them was given
+    costs : (K,) cosine costs of the frame's matches (track to detection), as gated
+    fps : the tracker's frames per second so far
+    version : learner model version in use (0: pretrained)
+    steps : learner optimisation steps in the weights in use, since the sequence began
+    """
+
+    frame: int
+    image: np.ndarray
+    boxes: np.ndarray
+    ids: list[int]
+    costs: np.ndarray
+    fps: float
+    version: int
+    steps: int
+
+
+def id_colour(track_id: int) -> tuple[int, int, int]:
+    """A stable, well-separated BGR colour for ``track_id`` (golden-ratio hues)."""
+    h = (track_id * _GOLDEN) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.85, 0.95)
+    return int(255 * b), int(255 * g), int(255 * r)
+
+
+def open_video_writer(path: str | Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
+    """An ``mp4v`` :class:`cv2.VideoWriter` for frames of ``size`` = (width, height)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*FOURCC), float(fps), size)
+    if not writer.isOpened():
+        raise OSError(f"{path}: OpenCV cannot write an {FOURCC} video here")
+    return writer
+
+
+class Annotator:
+    """Draws every frame's tracks and writes them to ``video`` (MP4) and/or ``frames_dir``
+    (``000001.png`` ...). A sink of :func:`tracker_proc.run.track_sequence`.
+
+    Parameters
+    ----------
+    video : path of the MP4 to write, or None
+    frames_dir : folder for PNGs, or None
+    fps : the video's frame rate (the source's)
+    config : the tracker's rules: tracks shorter than ``min_length`` are drawn thin (not in the
+        results yet), a trail ends with its track (``max_misses``)
+    """
+
+    def __init__(self, video: str | Path | None = None, frames_dir: str | Path | None = None,
+                 fps: float = 30.0, config: TrackerConfig | None = None) -> None:
+        self.video = Path(video) if video else None
+        self.frames_dir = Path(frames_dir) if frames_dir else None
+        if self.frames_dir:
+            self.frames_dir.mkdir(parents=True, exist_ok=True)
+        self.fps = fps
+        config = config or TrackerConfig()
+        self.min_length, self.max_misses = config.min_length, config.max_misses
+        self._writer: cv2.VideoWriter | None = None
+        self._trails: dict[int, deque] = {}
+        self._lengths: dict[int, int] = {}
+        self._last_seen: dict[int, int] = {}
+        self.written = 0
+
+    def draw(self, view: FrameView) -> np.ndarray:
+        """The annotated frame, BGR."""
+        img = cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR)
+        for box, tid in zip(view.boxes, view.ids, strict=True):
+            tid = int(tid)
+            self._lengths[tid] = self._lengths.get(tid, 0) + 1
+            x, y, w, h = (float(v) for v in box[:4])
+            x0, y0 = round(x - 1), round(y - 1)
+            x1, y1 = round(x - 1 + w), round(y - 1 + h)
+            trail = self._trails.setdefault(tid, deque(maxlen=TRAIL))
+            trail.append((round(x - 1 + w / 2), y1))  # feet: where a person walks
+            self._last_seen[tid] = view.frame
+            colour = id_colour(tid)
+            if self._lengths[tid] < self.min_length:
+                cv2.rectangle(img, (x0, y0), (x1, y1), colour, 1)
+                continue
+            if len(trail) > 1:
+                cv2.polylines(img, [np.asarray(trail, np.int32)], False, colour, 2, cv2.LINE_AA)
+            cv2.rectangle(img, (x0, y0), (x1, y1), colour, 2)
+            label = str(tid)
+            (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+            cv2.rectangle(img, (x0, y0 - th - 4), (x0 + tw + 4, y0), colour, -1)
+            cv2.putText(img, label, (x0 + 2, y0 - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                        (0, 0, 0), 1, cv2.LINE_AA)
+        for tid in [t for t, f in self._last_seen.items() if view.frame - f > self.max_misses]:
+            del self._trails[tid], self._last_seen[tid], self._lengths[tid]  # track ended
+        status = (f"frame {view.frame}  {view.fps:.1f} fps  model v{view.version}  "
+                  f"{view.steps} learner steps")
+        (tw, th), _ = cv2.getTextSize(status, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+        cv2.rectangle(img, (0, 0), (tw + 8, th + 10), (0, 0, 0), -1)
+        cv2.putText(img, status, (4, th + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        return img
+
+    def on_frame(self, view: FrameView) -> None:
+        img = self.draw(view)
+        if self.video:
+            if self._writer is None:
+                self._writer = open_video_writer(self.video, self.fps,
+                                                 (img.shape[1], img.shape[0]))
+            self._writer.write(img)
+        if self.frames_dir:
+            cv2.imwrite(str(self.frames_dir / f"{view.frame:06d}.png"), img)
+        self.written += 1
+
+    def close(self, report=None) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
