@@ -13,7 +13,7 @@ is done the grid writes ``OUT/table.md`` (mean ± std over seeds of MOTA, IDF1, 
 tracker's fps), ``OUT/cells.csv`` (one row per cell) and, with matplotlib, ``OUT/bars.png``.
 
 Cells run as Ray tasks (the ``experiments`` extra): on this machine by default, each task
-holding ``--cpus-per-cell`` cores and running ``launch.py --threads`` with as many, or on a
+holding ``--cpus-per-cell`` cores (:func:`cell_threads` sets ``launch.py --threads``), or on a
 running cluster (``--ray-address``), whose nodes must see ``OUT`` and the sequences at the same
 paths. ``--axis`` adds an axis of extra ``launch.py`` flags, e.g. ``--axis paper="--tracker paper"
 --axis hybrid="--tracker hybrid"``. ``--no-ray`` runs the cells here, one at a time.
@@ -46,10 +46,20 @@ VARIANTS: dict[str, list[str]] = {
     "random-negatives": ["--random-negatives"],
 }
 METRICS = ("MOTA", "IDF1", "HOTA", "IDSW")
-# Measured on the 2-core development machine (PETS09, 200 frames, DELTA): two cells side by
-# side on one core each took longer in total than one after the other on both cores; see README.
-DEFAULT_CPUS_PER_CELL = 2
+# Measured on the 2-core development machine (PETS09, 2 DELTA cells of 120 frames): side by side
+# on one core each 75 s in all, one after the other on both cores 123 s. A cell's start (imports,
+# weights) and the tracker's waits for its learner leave cores idle that another cell fills.
+DEFAULT_CPUS_PER_CELL = 1
 LOG_TAIL = 2000  # characters of a failed cell's log kept in FAILED
+
+
+def cell_threads(cpus: int, variant: str) -> int:
+    """``launch.py --threads`` for a cell that holds ``cpus`` cores: 0 (launch.py's own split,
+    tuned for the whole machine) when it holds them all; else every core for a tracker alone,
+    half of them each for a tracker and its learner."""
+    if cpus >= (os.cpu_count() or 1):
+        return 0
+    return cpus if "--no-learning" in VARIANTS[variant] else max(1, cpus // 2)
 
 
 @dataclass(frozen=True)
@@ -72,10 +82,11 @@ class Cell:
         parts = [self.name, self.model, self.variant, *([self.axis] if self.axis else [])]
         return out.joinpath("cells", *parts, f"seed{self.seed}")
 
-    def command(self, out_dir: Path, threads: int) -> list[str]:
+    def command(self, out_dir: Path, cpus: int) -> list[str]:
+        """The cell's ``launch.py`` command line, its torch threads fitted to ``cpus`` cores."""
         cmd = [sys.executable, str(ROOT / "launch.py"), "--seq", self.seq, "--out",
                str(out_dir), "--model", self.model, "--seed", str(self.seed),
-               "--mode", "deterministic", "--threads", str(threads),
+               "--mode", "deterministic", "--threads", str(cell_threads(cpus, self.variant)),
                *VARIANTS[self.variant], *self.axis_args]
         if self.max_frames is not None:
             cmd += ["--max-frames", str(self.max_frames)]
@@ -93,14 +104,15 @@ class Outcome:
     error: str = ""
 
 
-def run_cell(cell: Cell, out: Path, threads: int) -> Outcome:
-    """Run ``cell`` (one ``launch.py``), write its ``DONE`` or ``FAILED`` marker, return it."""
+def run_cell(cell: Cell, out: Path, cpus: int) -> Outcome:
+    """Run ``cell`` (one ``launch.py`` on ``cpus`` cores), write its ``DONE`` or ``FAILED``
+    marker, return it."""
     folder = cell.folder(out)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "FAILED").unlink(missing_ok=True)
     t0 = time.monotonic()
     with open(folder / "log.txt", "w") as log:
-        rc = subprocess.call(cell.command(folder, threads), stdout=log, stderr=subprocess.STDOUT,
+        rc = subprocess.call(cell.command(folder, cpus), stdout=log, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL, cwd=ROOT)
     seconds = time.monotonic() - t0
     run_json = folder / f"{cell.name}.run.json"
@@ -133,10 +145,10 @@ def plan(seqs: list[str], models: list[str], variants: list[str],
 # ------------------------------------------------------------------ running
 
 
-def run_local(cells: list[Cell], out: Path, threads: int, bar) -> dict[Cell, Outcome]:
+def run_local(cells: list[Cell], out: Path, cpus: int, bar) -> dict[Cell, Outcome]:
     results = {}
     for cell in cells:
-        results[cell] = run_cell(cell, out, threads)
+        results[cell] = run_cell(cell, out, cpus)
         bar.update(1)
         bar.set_postfix_str(f"{cell.name} {cell.variant} seed{cell.seed}", refresh=False)
     return results

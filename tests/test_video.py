@@ -199,3 +199,21 @@ def test_plots_of_a_learning_run(tmp_path):
               "swaps": [{"frame": 30, "version": 2}, {"frame": 40, "version": 4}]}
     learning_figure(report, costs, triplets, tmp_path / "A.learning.png")
     assert (tmp_path / "A.learning.png").read_bytes()[:8] == PNG
+
+
+def test_launch_passes_the_video_flags_on(synth, tmp_path):
+    import launch
+    from tracker_proc.sinks import output_flags
+    from tracker_proc.video import video_flags
+
+    seq_dir, video = synth
+    det = str(seq_dir / "det" / "det.txt")
+    args = launch.parse_args(["--video", str(video), "--det", det, "--save-video",
+                              str(tmp_path / "a.mp4"), "--plots", "--detector", "hog"])
+    flags = video_flags(args) + output_flags(args)
+    assert flags[flags.index("--det") + 1] == str(Path(det).resolve())
+    assert {"--video", "--save-video", "--plots", "--detector", "hog"} <= set(flags)
+    with pytest.raises(SystemExit):  # --det names one video's detections
+        launch.parse_args(["--video", str(video), str(video), "--det", det])
+    with pytest.raises(SystemExit):
+        launch.parse_args(["--video", str(tmp_path / "missing.mp4")])

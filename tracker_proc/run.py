@@ -137,7 +137,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("associate"):
                 ids = tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame
-            steps = describer.version - (base_version or describer.version)
+            steps = 0 if base_version is None else describer.version - base_version
             fps = frame / max(time.perf_counter() - start, 1e-9)
             if sinks:
                 with watch("draw"):
