@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -46,6 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--save-weights", metavar="DIR",
                    help="at the end of each sequence write its weights to DIR/<seq>.weights.npz "
                         "with a digest sidecar <seq>.weights.json (loadable with --weights)")
+    p.add_argument("--trace", metavar="FILE",
+                   help="write one JSON line per observed frame (stream, seq, frame, triplets, "
+                        "loss) to FILE, for plots")
     # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal once any
     # stream's frame K is observed, before its ack (and weights it caused) are sent. The ack of
     # K - 1 left a frame's work earlier, so the tracker's last acknowledged frame is K - 1.
@@ -88,15 +92,30 @@ def main(argv: list[str] | None = None) -> int:
         checkpointer.start(learner)
     if args.fault_at_frame:
         _inject_fault(learner, args.fault_at_frame)
+    trace = open(args.trace, "w") if args.trace else None  # noqa: SIM115 - open while serving
     server = LearnerServer(learner, args.endpoint, once=args.once,
                            stream_timeout=args.stream_timeout, checkpointer=checkpointer,
-                           save_weights=args.save_weights)
-    server.serve()  # returns on the last bye (--once), SIGTERM or SIGINT
+                           save_weights=args.save_weights,
+                           trace=_trace_writer(trace) if trace else None)
+    try:
+        server.serve()  # returns on the last bye (--once), SIGTERM or SIGINT
+    finally:
+        if trace:
+            trace.close()
     if checkpointer:
         path = checkpointer.save(learner, "exit")
         log(f"checkpoint on exit: {path or 'the newest one is current'}; "
             f"{checkpointer.written} written")
     return 0
+
+
+def _trace_writer(fh):
+    """One JSON line per frame, flushed: a reader at ``seq_done`` finds every frame's line."""
+    def write(stream: str, seq: str, frame: int, report) -> None:
+        fh.write(json.dumps({"stream": stream, "seq": seq, "frame": frame,
+                             "triplets": report.triplets, "loss": report.loss}) + "\n")
+        fh.flush()
+    return write
 
 
 def log(line: str) -> None:

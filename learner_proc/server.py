@@ -64,15 +64,19 @@ class LearnerServer:
     checkpointer : writes checkpoints as steps are taken (:mod:`learner_proc.checkpoint`)
     save_weights : a folder: at each ``seq_end`` the weights go to ``<seq>.weights.npz`` with
         a digest sidecar (:func:`shared.weights.save_weights`), usable with ``--weights``
+    trace : called with ``(stream, seq, frame, StepReport)`` after each observed frame (what
+        ``--trace`` writes for plots); it sees, never changes
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
                  stream_timeout: float = 600.0, log: LOG = _stderr,
                  context: zmq.Context | None = None, checkpointer: Checkpointer | None = None,
-                 save_weights: str | Path | None = None) -> None:
+                 save_weights: str | Path | None = None,
+                 trace: Callable[..., None] | None = None) -> None:
         self.learner = learner
         self.checkpointer = checkpointer
         self.save_weights = Path(save_weights) if save_weights else None
+        self.trace = trace
         self.spec = arch_spec(learner.arch)
         self.once = once
         self.stream_timeout = stream_timeout
@@ -287,6 +291,8 @@ class LearnerServer:
                 self.log(f"{s.hello.stream}/{msg.seq} frame {msg.frame}: {report.skipped} "
                          f"step(s) skipped ({self.learner.last_skip}), the model kept as it "
                          f"was; {self.learner.skipped} skipped in all")
+            if self.trace:
+                self.trace(s.hello.stream, msg.seq, msg.frame, report)
             if report.trained:
                 if self.checkpointer:  # before the ack: acked versions are on disk by then
                     self.checkpointer.after_steps(self.learner)

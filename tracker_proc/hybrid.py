@@ -130,6 +130,7 @@ class HybridTracker:
         self.max_lost = max(1, round(c.max_lost_s * frame_rate))
         self.live: list[HybridTrack] = []
         self.ended: list[HybridTrack] = []
+        self.last_costs = np.zeros(0)  # appearance cost of each match of the last update
         self._next_id = 1
 
     # -- one frame ---------------------------------------------------------------------------
@@ -160,6 +161,7 @@ class HybridTracker:
         # 3. Tentative tracks, confident detections left.
         m3, _, left = self._match(pairs, tentative, left, appearance=True)
         matches = m1 + m2 + m3
+        self.last_costs = np.array([pairs.app[t, d] for t, d in matches], dtype=np.float64)
 
         if c.adaptive_gate:
             # Matches that motion vouches for are true pairs whatever their appearance: their
