@@ -192,10 +192,11 @@ def main(argv: list[str] | None = None) -> int:
         for open_seq in openers:
             seq = open_seq()
             try:
+                rules = tracker_config(args)
                 sinks = make_sinks(args, seq, out, several=len(openers) > 1,
                                    trace=Path(args.learner_trace) if args.learner_trace else None,
-                                   stream=args.stream)
-                report = track_sequence(seq, describer, out, config=tracker_config(args),
+                                   stream=args.stream, config=rules)
+                report = track_sequence(seq, describer, out, config=rules,
                                         link=link, max_frames=args.max_frames, sinks=sinks)
             finally:
                 if hasattr(seq, "close"):

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.config import TrackerConfig
+from shared.config import HybridConfig, TrackerConfig
 
 TRAIL = 16  # frames of trail behind each track: a second at 15 fps, short enough to stay legible
 _GOLDEN = 0.618033988749895
@@ -75,19 +75,24 @@ class Annotator:
     video : path of the MP4 to write, or None
     frames_dir : folder for PNGs, or None
     fps : the video's frame rate (the source's)
-    config : the tracker's rules: tracks shorter than ``min_length`` are drawn thin (not in the
-        results yet), a trail ends with its track (``max_misses``)
+    config : the tracker's rules: tracks not reported yet are drawn thin (the paper's: shorter
+        than ``min_length``; the hybrid one's: not confirmed, ``min_hits``), a trail ends with
+        its track (``max_misses``; the hybrid one's: ``max_lost_s``)
     """
 
     def __init__(self, video: str | Path | None = None, frames_dir: str | Path | None = None,
-                 fps: float = 30.0, config: TrackerConfig | None = None) -> None:
+                 fps: float = 30.0, config: TrackerConfig | HybridConfig | None = None) -> None:
         self.video = Path(video) if video else None
         self.frames_dir = Path(frames_dir) if frames_dir else None
         if self.frames_dir:
             self.frames_dir.mkdir(parents=True, exist_ok=True)
         self.fps = fps
-        config = config or TrackerConfig()
-        self.min_length, self.max_misses = config.min_length, config.max_misses
+        if isinstance(config, HybridConfig):
+            self.min_length = config.min_hits
+            self.max_misses = max(1, round(config.max_lost_s * fps))
+        else:
+            config = config or TrackerConfig()
+            self.min_length, self.max_misses = config.min_length, config.max_misses
         self._writer: cv2.VideoWriter | None = None
         self._trails: dict[int, deque] = {}
         self._lengths: dict[int, int] = {}
@@ -99,6 +104,8 @@ class Annotator:
         img = cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR)
         for box, tid in zip(view.boxes, view.ids, strict=True):
             tid = int(tid)
+            if tid == 0:  # a detection no track took (the hybrid tracker's weak ones)
+                continue
             self._lengths[tid] = self._lengths.get(tid, 0) + 1
             x, y, w, h = (float(v) for v in box[:4])
             x0, y0 = round(x - 1), round(y - 1)

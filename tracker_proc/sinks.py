@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from shared.config import HybridConfig, TrackerConfig
+
 LEARNER_TRACE = "learner_trace.jsonl"  # in --out: the learner's per-frame trace, for --plots
 
 
@@ -38,9 +40,11 @@ def output_flags(args: argparse.Namespace) -> list[str]:
 
 
 def make_sinks(args: argparse.Namespace, seq, out_dir: Path, several: bool,
-               trace: Path | None = None, stream: str | None = None) -> list:
+               trace: Path | None = None, stream: str | None = None,
+               config: TrackerConfig | HybridConfig | None = None) -> list:
     """The sinks the flags ask for, for one sequence ``seq`` (``several``: more than one
-    sequence in this run, so file names take the sequence's)."""
+    sequence in this run, so file names take the sequence's; ``config``: the tracker's
+    rules, which say when a track is reported and when it has ended)."""
     sinks: list = []
     if args.save_video or args.save_frames:
         from tracker_proc.draw import Annotator
@@ -51,7 +55,7 @@ def make_sinks(args: argparse.Namespace, seq, out_dir: Path, several: bool,
         frames = Path(args.save_frames) if args.save_frames else None
         if frames and several:
             frames = frames / seq.name
-        sinks.append(Annotator(video, frames, fps=seq.info.frame_rate))
+        sinks.append(Annotator(video, frames, fps=seq.info.frame_rate, config=config))
     if args.plots:
         from tracker_proc.plots import PlotSink
 
