@@ -32,27 +32,35 @@ class AppearanceMemory:
         if size < 1:
             raise ValueError(f"appearance memory size must be >= 1, got {size}")
         self.patches: deque[np.ndarray] = deque(maxlen=size)
-        self.descriptors: deque[np.ndarray] = deque(maxlen=size)
+        self._rows = np.zeros((0, 0), dtype=np.float32)  # (size, D) ring of unit descriptors
+        self._next = 0  # the ring row the next descriptor goes to
         self.template = np.zeros(0, dtype=np.float32)
 
     def __len__(self) -> int:
         return len(self.patches)
 
     def add(self, patch: np.ndarray, descriptor: np.ndarray) -> None:
+        d = unit(np.asarray(descriptor, dtype=np.float32))
+        if not self._rows.size:
+            self._rows = np.zeros((self.patches.maxlen, len(d)), dtype=np.float32)
         self.patches.append(patch)
-        self.descriptors.append(unit(np.asarray(descriptor, dtype=np.float32)))
+        self._rows[self._next] = d
+        self._next = (self._next + 1) % len(self._rows)
         self._refresh()
 
     def set_descriptors(self, descriptors: np.ndarray) -> None:
         """Replace every remembered descriptor (oldest first), e.g. after a weight swap."""
-        if len(descriptors) != len(self.patches):
-            raise ValueError(f"{len(descriptors)} descriptors for {len(self.patches)} patches")
-        self.descriptors = deque((unit(np.asarray(d, dtype=np.float32)) for d in descriptors),
-                                 maxlen=self.patches.maxlen)
+        n = len(self.patches)
+        if len(descriptors) != n:
+            raise ValueError(f"{len(descriptors)} descriptors for {n} patches")
+        for k, d in enumerate(descriptors):
+            self._rows[k] = unit(np.asarray(d, dtype=np.float32))
+        self._next = n % len(self._rows)
         self._refresh()
 
     def _refresh(self) -> None:
-        self.template = unit(np.mean(np.stack(self.descriptors), axis=0))
+        # A ring row not written yet is zero, so the sum is over the remembered ones only.
+        self.template = unit(self._rows.sum(axis=0))
 
 
 class AdaptiveGate:
