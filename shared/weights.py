@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.archs import arch_spec
+from shared.archs import ARCHS, arch_spec
 from shared.digest import state_digest
 from shared.lpips_ckpt import CheckpointError, parse_lpips_ckpt
 
@@ -95,7 +95,8 @@ def _check_state(arch: str, state: Mapping[str, Any], where: str) -> dict[str, n
     if set(state) != set(shapes):
         extra = [k for k in state if k not in shapes]
         missing = [k for k in shapes if k not in state]
-        raise WeightsError(f"{where}: not {arch}'s keys: unexpected {extra}, missing {missing}")
+        raise WeightsError(f"{where}: not {arch}'s keys: unexpected {_few(extra)}, "
+                           f"missing {_few(missing)}")
     out: dict[str, np.ndarray] = {}
     for key, shape in shapes.items():
         arr = state[key]
@@ -106,6 +107,12 @@ def _check_state(arch: str, state: Mapping[str, Any], where: str) -> dict[str, n
         if not np.isfinite(out[key]).all():
             raise WeightsError(f"{where}: key {key!r} holds non-finite values")
     return out
+
+
+def _few(names: list[str], shown: int = 6) -> str:
+    """A list of names for a message, cut after ``shown``."""
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return f"{names[:shown]}{more}"
 
 
 def read_pth(path: Path, where: str) -> dict[str, Any]:
@@ -123,7 +130,7 @@ def read_pth(path: Path, where: str) -> dict[str, Any]:
         why = [s.strip() for s in str(exc).splitlines() if s.strip() and not s.startswith(
             ("Weights only load failed", "Check the documentation", "Please file an issue"))]
         raise WeightsError(f"{where}: refused by torch.load(weights_only=True): "
-                           f"{' '.join(why) or type(exc).__name__}") from exc
+                           f"{type(exc).__name__}: {' '.join(why)[:300]}") from exc
     if not isinstance(raw, Mapping):
         raise WeightsError(f"{where}: holds a {type(raw).__name__}, not a state_dict")
     out: dict[str, Any] = {}
@@ -211,10 +218,15 @@ def _load_user_weights(arch: str, path: Path, log: Log) -> dict[str, np.ndarray]
     where = f"--weights {path}"
     if not path.is_file():
         raise WeightsError(f"{where}: no such file")
+    if path.stat().st_size == 0:
+        raise WeightsError(f"{where}: empty file")
     try:  # torch's zip format holds "<name>/data.pkl"; any other zip is taken for an .npz
         with zipfile.ZipFile(path) as zf:
             is_pth = any(n.endswith("/data.pkl") for n in zf.namelist())
-    except (OSError, zipfile.BadZipFile):
+    except (OSError, zipfile.BadZipFile) as exc:
+        if path.suffix.lower() == ".npz":  # an .npz is a zip: this one is truncated or no .npz
+            raise WeightsError(f"{where}: not a readable .npz (truncated or corrupt: {exc})"
+                               ) from exc
         is_pth = True  # torch's legacy format, or something torch.load will refuse clearly
     if is_pth:
         raw = read_pth(path, where)
@@ -223,6 +235,10 @@ def _load_user_weights(arch: str, path: Path, log: Log) -> dict[str, np.ndarray]
             raw = load_npz(path)
         except (OSError, ValueError, zipfile.BadZipFile) as exc:
             raise WeightsError(f"{where}: not a readable .npz: {exc}") from exc
+    other = [a for a in ARCHS if a != arch and set(raw) == set(expected_shapes(a))]
+    if other:
+        raise WeightsError(f"{where}: holds {other[0]}'s weights, not {arch}'s "
+                           f"(--model {other[0]}?)")
     state = _check_state(arch, raw, where)
     digest = state_digest(state)
     note = "the pinned ImageNet weights" if digest == PINNED_DIGESTS[arch] else "user weights"

@@ -78,10 +78,20 @@ def summary_line(report) -> str:
     return ", ".join(parts)
 
 
+def _stop_on_signal(signum: int, _frame: object) -> None:
+    """SIGTERM and SIGINT unwind like an exception (exit status 128 + signal), so the rows
+    tracked so far reach <name>.partial.txt and the learner gets its bye; a second one of
+    either ends the process at once."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_DFL)
+    print(f"[tracker] {signal.Signals(signum).name}: stopping", file=sys.stderr, flush=True)
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    # SIGTERM unwinds like an exception, so the rows tracked so far reach <name>.partial.txt.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _stop_on_signal)
     device = configure_torch(args.device, args.threads, args.seed, share=bool(args.endpoint))
     precision, why = resolve_precision(args.precision, device)
     from torch import get_num_threads as torch_threads
@@ -125,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
             link.connect()
         for seq_dir in seq_dirs:
             seq = load_sequence(seq_dir)
+            for note in seq.notes:  # input faults tolerated (skipped and counted, or sorted)
+                log(f"warning: {note}")
             report = track_sequence(seq, describer, out, config=TrackerConfig(), link=link,
                                     max_frames=args.max_frames)
             reports.append(report)

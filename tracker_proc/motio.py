@@ -31,8 +31,15 @@ def read_mot_file(path: str | os.PathLike, min_cols: int = 6) -> np.ndarray:
     skipped. Any other line that is not ``min_cols`` or more comma-separated numbers raises
     :class:`MotFormatError` naming ``path:line``.
     """
+    return read_mot_rows(path, min_cols)[0]
+
+
+def read_mot_rows(path: str | os.PathLike, min_cols: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_mot_file`, with the 1-based line number of each row (an ``(N,)`` int array),
+    so that later checks can name the line at fault."""
     path = Path(path)
     rows: list[list[float]] = []
+    linenos: list[int] = []
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
@@ -57,9 +64,10 @@ def read_mot_file(path: str | os.PathLike, min_cols: int = 6) -> np.ndarray:
             raise MotFormatError(
                 f"{path}:{lineno}: frame must be a positive integer, got {parts[0]}")
         rows.append(values + [-1.0] * (10 - len(values)))
+        linenos.append(lineno)
     if not rows:
-        return np.zeros((0, 10), dtype=np.float64)
-    return np.asarray(rows, dtype=np.float64)
+        return np.zeros((0, 10), dtype=np.float64), np.zeros(0, dtype=np.int64)
+    return np.asarray(rows, dtype=np.float64), np.asarray(linenos, dtype=np.int64)
 
 
 def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
@@ -104,12 +112,20 @@ class Sequence:
         Frame number (1-based) to an ``(N, 5)`` array of ``x, y, w, h, score``.
     gt_path : Path or None
         ``gt/gt.txt`` when present.
+    skipped : dict[str, int]
+        ``det.txt`` rows left out, by reason (``invalid_boxes``: zero or negative width or
+        height; ``rows_beyond_end``: a frame after the last image).
+    notes : list[str]
+        One line per kind of input fault tolerated, naming the file and the first line at fault.
     """
 
     root: Path
     info: SequenceInfo
     detections: dict[int, np.ndarray] = field(repr=False)
     gt_path: Path | None = None
+    skipped: dict[str, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    _size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) of frame 1
 
     @property
     def name(self) -> str:
@@ -123,15 +139,47 @@ class Sequence:
         return self.root / self.info.im_dir / f"{frame:06d}{self.info.im_ext}"
 
     def read_frame(self, frame: int) -> np.ndarray:
-        """The frame as an RGB uint8 array; raises :class:`MotFormatError` naming the file."""
+        """The frame as an RGB uint8 array.
+
+        Raises :class:`MotFormatError` naming the file and frame when it is missing, empty, not
+        decodable (a truncated or corrupt image), or not the size of the sequence (``seqinfo.ini``'s
+        ``imWidth x imHeight``, else frame 1's): boxes are in the coordinates of that size.
+        """
         path = self.frame_path(frame)
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise MotFormatError(f"{path}: frame {frame} of {self.name} is missing or unreadable")
+        where = f"{path}: frame {frame} of {self.name}"
+        if image is None or not _jpeg_complete(path):
+            if not path.is_file():
+                raise MotFormatError(f"{where} is missing")
+            if path.stat().st_size == 0:
+                raise MotFormatError(f"{where} is an empty file")
+            raise MotFormatError(f"{where} is unreadable (truncated, corrupt or not an image)")
+        height, width = image.shape[:2]
+        if self.info.width > 0 and self.info.height > 0:
+            want, source = (self.info.width, self.info.height), "seqinfo.ini says"
+        else:
+            self._size = self._size or (width, height)
+            want, source = self._size, "frame 1 is"
+        if (width, height) != want:
+            raise MotFormatError(f"{where} is {width}x{height}, {source} {want[0]}x{want[1]}")
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
     def frame_detections(self, frame: int) -> np.ndarray:
         return self.detections.get(frame, np.zeros((0, 5), dtype=np.float64))
+
+
+def _jpeg_complete(path: Path) -> bool:
+    """False for a JPEG without its end-of-image marker (trailing zero bytes allowed): libjpeg
+    decodes a truncated file, warns on stderr and fills the rest grey, which cv2 returns as a
+    good image. Other formats: True (their decoders refuse truncation)."""
+    if path.suffix.lower() not in (".jpg", ".jpeg"):
+        return True
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, path.stat().st_size - 64))
+            return f.read().rstrip(b"\0").endswith(b"\xff\xd9")
+    except OSError:
+        return False
 
 
 def _read_seqinfo(root: Path) -> SequenceInfo | None:
@@ -178,29 +226,87 @@ def find_sequences(paths: Iterable[str | os.PathLike]) -> list[Path]:
     return found
 
 
+def _check_images(root: Path, info: SequenceInfo, names: set[str], stated: bool) -> None:
+    """Every frame ``1 … info.length`` must have its image, and with a ``seqinfo.ini``
+    (``stated``) no numbered image of the same extension may lie beyond its ``seqLength``."""
+    im_dir = root / info.im_dir
+    source = f"{root / 'seqinfo.ini'} (seqLength={info.length}, imExt={info.im_ext})" if stated \
+        else f"the {info.length} images in {im_dir}"
+    missing = [f for f in range(1, info.length + 1) if f"{f:06d}{info.im_ext}" not in names]
+    if missing:
+        others = sorted({Path(n).suffix for n in names} - {info.im_ext})
+        hint = f"; {im_dir} holds {'/'.join(others)} images" if others else ""
+        raise MotFormatError(
+            f"{im_dir / f'{missing[0]:06d}{info.im_ext}'}: frame {missing[0]} of {info.name} is "
+            f"missing ({len(missing)} of the {info.length} frames named by {source} are "
+            f"absent{hint})")
+    if stated:
+        stems = [Path(n).stem for n in names if Path(n).suffix == info.im_ext]
+        beyond = sorted(int(s) for s in stems if s.isdigit() and int(s) > info.length)
+        if beyond:
+            raise MotFormatError(
+                f"{root / 'seqinfo.ini'}: seqLength={info.length}, but {im_dir} holds "
+                f"{len(beyond)} more frames (up to {beyond[-1]})")
+
+
+def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length: int,
+                    skipped: dict[str, int], notes: list[str]) -> np.ndarray:
+    """Leave out the rows no frame can use, counted in ``skipped`` and noted once per kind
+    (naming the first line); note rows out of frame order (they are sorted, not refused)."""
+    if len(rows) > 1 and (back := np.flatnonzero(np.diff(rows[:, 0]) < 0)).size:
+        i = back[0] + 1
+        notes.append(f"{det_path}:{lines[i]}: frame {rows[i, 0]:.0f} after frame "
+                     f"{rows[i - 1, 0]:.0f}: rows are out of frame order (taken in frame order)")
+    checks = (
+        ("invalid_boxes", lambda r: (r[:, 4] <= 0) | (r[:, 5] <= 0),
+         lambda r: f"a box of zero or negative size (w {r[4]:g}, h {r[5]:g})"),
+        ("rows_beyond_end", lambda r: r[:, 0] > length,
+         lambda r: f"frame {r[0]:.0f} is beyond the sequence's last frame, {length}"),
+    )
+    for key, test, what in checks:
+        bad = test(rows)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            skipped[key] = int(bad.sum())
+            notes.append(f"{det_path}:{lines[i]}: {what(rows[i])}: {skipped[key]} such rows "
+                         f"skipped (run.json {key})")
+            rows, lines = rows[~bad], lines[~bad]
+    return rows
+
+
 def load_sequence(root: str | os.PathLike) -> Sequence:
-    """Open a sequence folder and parse its detections.
+    """Open a sequence folder, check its images against ``seqinfo.ini`` and parse its detections.
 
     Frame count and image extension come from ``seqinfo.ini`` when present, else from the image
-    folder's listing.
+    folder's listing. Every frame must have its image (a missing one is an error naming it, before
+    any frame is tracked); ``det.txt`` rows that no frame can use are skipped and counted in
+    :attr:`Sequence.skipped` (:func:`_vet_detections`).
     """
     root = Path(root)
     det_path = root / "det" / "det.txt"
     if not det_path.is_file():
         raise MotFormatError(f"{root}: no det/det.txt")
-    info = _read_seqinfo(root) or SequenceInfo(name=root.name)
+    stated = _read_seqinfo(root)
+    info = stated or SequenceInfo(name=root.name)
     im_dir = root / info.im_dir
     if not im_dir.is_dir():
-        raise MotFormatError(f"{im_dir}: image folder missing")
+        raise MotFormatError(f"{im_dir}: image folder missing"
+                             + (f" (imDir={info.im_dir} in {root / 'seqinfo.ini'})"
+                                if stated else ""))
+    names = {p.name for p in im_dir.iterdir() if p.suffix.lower() in IMAGE_EXTS}
     if info.length <= 0:
-        images = sorted(p for p in im_dir.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+        images = sorted(names)
         if not images:
             raise MotFormatError(f"{im_dir}: no images")
-        info.im_ext = images[0].suffix
-        info.length = len(images)
-    rows = read_mot_file(det_path)
+        info.im_ext = Path(images[0]).suffix
+        info.length = sum(Path(n).suffix == info.im_ext for n in names)
+    _check_images(root, info, names, stated is not None and stated.length > 0)
+    rows, lines = read_mot_rows(det_path)
+    skipped: dict[str, int] = {}
+    notes: list[str] = []
     detections: dict[int, np.ndarray] = {}
     if len(rows):
+        rows = _vet_detections(det_path, rows, lines, info.length, skipped, notes)
         order = np.argsort(rows[:, 0], kind="stable")
         rows = rows[order]
         frames = rows[:, 0].astype(int)
@@ -208,4 +314,4 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
             detections[int(f)] = rows[frames == f][:, [2, 3, 4, 5, 6]].copy()
     gt = root / "gt" / "gt.txt"
     return Sequence(root=root, info=info, detections=detections,
-                    gt_path=gt if gt.is_file() else None)
+                    gt_path=gt if gt.is_file() else None, skipped=skipped, notes=notes)

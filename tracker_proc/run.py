@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +30,10 @@ class SequenceReport:
     frames: int = 0
     detections: int = 0
     empty_boxes: int = 0  # boxes with nothing left inside the image after clipping
+    # det.txt rows left out when the sequence was loaded (motio.load_sequence): zero or negative
+    # width or height; a frame after the last image.
+    invalid_boxes: int = 0
+    rows_beyond_end: int = 0
     seconds: float = 0.0
     fps: float = 0.0
     tracks: int = 0
@@ -55,6 +60,10 @@ class SequenceReport:
     results: str = ""
 
 
+def _warn(line: str) -> None:
+    print(f"[tracker] {line}", file=sys.stderr, flush=True)
+
+
 def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                    config: TrackerConfig | None = None, link: LearnerLink | None = None,
                    max_frames: int | None = None, progress: bool | None = None,
@@ -62,13 +71,16 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
     when the sequence has ground truth, and ``.run.json``).
 
-    If a frame cannot be read, the rows tracked so far go to ``<name>.partial.txt`` before the
-    error propagates, so no finished work is lost.
+    If a frame cannot be read, or the run is interrupted (SIGTERM, Ctrl-C) before the results are
+    written, the rows tracked so far go to ``<name>.partial.txt`` before the exception
+    propagates, so no finished work is lost.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     patch_size = arch_spec(describer.arch).patch_size
     tracker = Tracker(config)
-    report = SequenceReport(sequence=seq.name, precision=describer.precision)
+    report = SequenceReport(sequence=seq.name, precision=describer.precision,
+                            invalid_boxes=seq.skipped.get("invalid_boxes", 0),
+                            rows_beyond_end=seq.skipped.get("rows_beyond_end", 0))
     if describer.reset():
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
     if link:
@@ -91,6 +103,11 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("crop"):
                 patches, kept = crop_patches(image, dets, patch_size)
             boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
+            if len(kept) < len(dets) and not report.empty_boxes:
+                outside = dets[np.setdiff1d(np.arange(len(dets)), kept)[0], :4]
+                _warn(f"{seq.name} frame {frame}: box {', '.join(f'{v:g}' for v in outside)} "
+                      f"lies outside the {image.shape[1]}x{image.shape[0]} image: skipped "
+                      "(these are counted in run.json empty_boxes)")
             report.detections += len(dets)
             report.empty_boxes += len(dets) - len(kept)
             swapped = False
@@ -116,14 +133,17 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                 tracker.update(frame, boxes, descriptors, patches)
             report.frames = frame
             watch.lap(marked=swapped)
-    except BaseException:
-        write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
+        # The tracker's own throughput: the learner's summary may take a moment more.
+        report.seconds = time.perf_counter() - start
+        report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
+        done = link.end_sequence(report.frames) if link else None
+    except BaseException as exc:  # an unreadable frame, SIGTERM, Ctrl-C: keep what was tracked
+        partial = out_dir / f"{seq.name}.partial.txt"
+        write_results(partial, tracker.results())
+        why = "interrupted" if isinstance(exc, (SystemExit, KeyboardInterrupt)) else "failed"
+        _warn(f"{seq.name}: {why} after frame {report.frames}; what was tracked is in {partial}")
         raise
-    # The tracker's own throughput: the learner's summary may take a moment more.
-    report.seconds = time.perf_counter() - start
-    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
     if link:
-        done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
         report.wire_bytes = link.stats.bytes_sent - bytes0
