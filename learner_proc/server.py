@@ -18,10 +18,12 @@ import signal
 import sys
 import time
 import traceback
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from learner_proc.learner import OnlineLearner
 from shared import protocol as P
@@ -29,6 +31,10 @@ from shared.archs import arch_spec
 
 MAX_STREAMS = 64
 MAX_ERROR_CHARS = 1000  # an error reply never echoes a peer's huge value back in full
+PROGRESS_EVERY = 1000  # frames of a stream between two progress lines in the log
+# Connections closed under a session, remembered so that messages already queued from them are
+# dropped quietly instead of refused one by one (routing ids are never reused by a socket).
+MAX_GONE = 1024
 LOG = Callable[[str], None]
 
 
@@ -46,6 +52,7 @@ class Session:
     last_frame: int = 0
     last_seen: float = field(default_factory=time.monotonic)
     loss_mark: int = 0  # index into learner.losses where the current sequence began
+    fd: int | None = None  # the connection's file descriptor: its monitor events name it
 
 
 class LearnerServer:
@@ -79,6 +86,10 @@ class LearnerServer:
         self.sessions: dict[bytes, Session] = {}
         self.errors = 0
         self.dropped_sends = 0
+        self.late_messages = 0  # queued by a connection that had closed when they were read
+        # Most sessions, selective buffers of one stream, and triplets waiting for a batch seen.
+        self.high_water = {"sessions": 0, "buffers": 0, "pending_triplets": 0}
+        self._gone: OrderedDict[bytes, None] = OrderedDict()
         self._stop = False
         self._served_any = False
         self._weights: tuple[int, P.Weights, list] | None = None
@@ -95,22 +106,59 @@ class LearnerServer:
             with contextlib.suppress(ValueError):
                 signal.signal(sig, self.stop)
         self.log(f"serving {self.learner.arch} on {self.endpoint}")
+        # A connection that closes (its tracker exited, was killed, or its connection broke)
+        # ends its session at once, not after the silence timeout: see _peer_events.
+        self._monitor = self.sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         poller = zmq.Poller()
         poller.register(self.sock, zmq.POLLIN)
+        poller.register(self._monitor, zmq.POLLIN)
         next_expiry = time.monotonic() + 1.0
         while not self._stop:
             if poller.poll(200):
-                parts = self.sock.recv_multipart(copy=False)
-                self.handle(parts[0].bytes, parts[1:])
+                self._peer_events()  # first, so that a reused fd is never taken for its old peer
+                if self.sock.poll(0):
+                    parts = self.sock.recv_multipart(copy=False)
+                    identity = parts[0].bytes
+                    self.handle(identity, parts[1:])
+                    if identity in self.sessions and self.sessions[identity].fd is None:
+                        self.sessions[identity].fd = parts[0].get(zmq.SRCFD)
             # On a timer, not only when idle: a busy learner must still drop silent streams.
             if time.monotonic() >= next_expiry:
                 self._expire_silent()
                 next_expiry = time.monotonic() + 1.0
             if self.once and self._served_any and not self.sessions:
                 break
+        self.sock.disable_monitor()
+        self._monitor.close(0)
         self.sock.close(0)
         self.log(f"stopped: version {self.learner.version}, {self.learner.batches} batches, "
-                 f"{self.errors} refused messages")
+                 f"{self.errors} refused messages, {self.dropped_sends} sends dropped, "
+                 f"{self.late_messages} late messages dropped; high water: "
+                 + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items()))
+
+    def _peer_events(self) -> None:
+        """Release the session of every connection that closed.
+
+        libzmq's monitor names a connection by its file descriptor, which each message's
+        ``SRCFD`` property also gives (recorded on the session's first message). A tracker
+        that is killed or exits closes its connections at once, so its session and buffers go
+        within one poll. A tracker that stalls, or whose host vanishes, keeps its connection
+        open: the silence timeout (``stream_timeout``) releases it. ZMTP heartbeats on this
+        socket would catch those too, but libzmq stops reading a connection whose queue is full
+        (an async tracker ahead of a busy learner), so its heartbeats go unanswered and a
+        healthy tracker would be cut off with its queued frames.
+        """
+        while self._monitor.poll(0):
+            event = recv_monitor_message(self._monitor)
+            fd = int(event["value"])
+            for ident in [i for i, s in self.sessions.items() if s.fd == fd]:
+                # ACCEPTED on a session's fd: the fd was reused, so its connection closed too.
+                self.log(f"stream {self.sessions[ident].hello.stream!r}: its connection "
+                         "closed (the tracker exited or its connection broke)")
+                self._close(ident)
+                self._gone[ident] = None
+                while len(self._gone) > MAX_GONE:
+                    self._gone.popitem(last=False)
 
     def _expire_silent(self) -> None:
         now = time.monotonic()
@@ -167,6 +215,9 @@ class LearnerServer:
 
     def handle(self, identity: bytes, parts: list) -> None:
         """Decode, validate and act on one message; never raises for a bad message."""
+        if identity in self._gone:  # its connection closed and its session was released
+            self.late_messages += 1
+            return
         try:
             msg = P.decode(parts)
         except P.ProtocolError as exc:
@@ -275,6 +326,7 @@ class LearnerServer:
             report = self.learner.observe(s.hello.stream, msg.frame, msg.patches)
             if report.trained:
                 self.publish(s.hello.stream, msg.seq, msg.frame)
+        self._note_high_water(s, msg.frame)
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=msg.frame,
                                   model_version=self.learner.version))
 
@@ -293,6 +345,16 @@ class LearnerServer:
                  f"({st.describe_s + st.train_s:.1f} s busy)")
         s.seq = None
         self.learner.start_sequence(s.hello.stream)
+
+    def _note_high_water(self, s: Session, frame: int) -> None:
+        buffers = len(self.learner.stream(s.hello.stream).buffers)
+        for key, value in (("sessions", len(self.sessions)), ("buffers", buffers),
+                           ("pending_triplets", len(self.learner.pending))):
+            self.high_water[key] = max(self.high_water[key], value)
+        if frame % PROGRESS_EVERY == 0:
+            self.log(f"{s.hello.stream}/{s.seq}: frame {frame}, version {self.learner.version}, "
+                     f"{buffers} buffers, {len(self.learner.pending)} triplets pending, "
+                     f"{len(self.sessions)} streams")
 
     def _close(self, identity: bytes) -> None:
         s = self.sessions.pop(identity, None)
