@@ -7,6 +7,8 @@ import os
 import signal
 import sys
 
+import zmq
+
 from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
 from shared.runtime import PRECISIONS, configure_torch, resolve_precision
@@ -30,15 +32,69 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--random-negatives", action="store_true")
     p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
     p.add_argument("--stream-timeout", type=float, default=600.0,
-                   help="seconds of silence after which a stream is dropped")
+                   help="seconds of silence after which a stream is dropped (a stream whose "
+                        "connection closes is dropped at once)")
+    p.add_argument("--curve-secret", metavar="FILE",
+                   help="CURVE: the learner's server.key_secret (from `python -m learner_proc "
+                        "keygen DIR`); required to bind anything but ipc://, inproc:// or a "
+                        "loopback tcp:// address")
+    p.add_argument("--curve-allow", metavar="DIR",
+                   help="CURVE: folder of the client public keys (*.key) allowed in")
+    p.add_argument("--insecure", action="store_true",
+                   help="bind a network address without CURVE: anyone who reaches it can "
+                        "stream frames and read the weights")
     # Fault injection for tests: "K:KILL" or "K:STOP" sends this process that signal when any
     # stream's frame K arrives, before it is observed.
     p.add_argument("--fault-at-frame", default="", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
 
+def keygen_main(argv: list[str]) -> int:
+    """``python -m learner_proc keygen DIR [--client NAME ...]``."""
+    from learner_proc.security import keygen
+    from shared.curve import CurveError
+
+    p = argparse.ArgumentParser(
+        prog="python -m learner_proc keygen",
+        description="Write CURVE keys: DIR/server.key (public: give it to every tracker), "
+                    "DIR/server.key_secret (the learner's, --curve-secret), per client "
+                    "DIR/NAME.key_secret (that tracker's, --curve-client-secret) and "
+                    "DIR/allowed/NAME.key (the learner's allow-list, --curve-allow).")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--client", action="append", metavar="NAME",
+                   help="a client key pair to make (repeatable; default: one named client)")
+    args = p.parse_args(argv)
+    try:
+        written = keygen(args.dir, args.client or ["client"])
+    except CurveError as exc:
+        print(f"[learner] error: {exc}", file=sys.stderr)
+        return 2
+    for path in written:
+        print(path)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["keygen"]:
+        return keygen_main(argv[1:])
     args = parse_args(argv)
+    from learner_proc.security import check_binding, server_keys, start_authenticator
+    from shared.curve import CurveError
+
+    try:  # before anything slow: a refused binding is answered at once
+        check_binding(args.endpoint, args.curve_secret, args.curve_allow, args.insecure)
+        curve = server_keys(args.curve_secret) if args.curve_secret else None
+        auth = start_authenticator(zmq.Context.instance(), args.curve_allow,
+                                   log=lambda m: print(f"[learner] {m}", file=sys.stderr)
+                                   ) if curve else None
+    except CurveError as exc:
+        print(f"[learner] error: {exc}", file=sys.stderr)
+        return 2
+    if args.insecure:
+        print(f"[learner] WARNING: --insecure: {args.endpoint} takes any client, unencrypted; "
+              "anyone who can reach it can stream frames to this learner and read its weights",
+              file=sys.stderr)
     device = configure_torch(args.device, args.threads, args.seed)
     precision, why = resolve_precision(args.precision, device)
     print(f"[learner] precision: {precision} ({why}), device {device}", file=sys.stderr)
@@ -59,8 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.fault_at_frame:
         _inject_fault(learner, args.fault_at_frame)
     server = LearnerServer(learner, args.endpoint, once=args.once,
-                           stream_timeout=args.stream_timeout)
+                           stream_timeout=args.stream_timeout, curve=curve)
     server.serve()
+    if auth:
+        auth.stop()
     return 0
 
 

@@ -64,11 +64,15 @@ class LearnerServer:
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
     once : exit after the last stream says bye (how ``launch.py`` runs it)
     stream_timeout : seconds of silence after which a stream is dropped
+    curve : the learner's CURVE ``(public, secret)`` key pair: the socket is a CURVE server,
+        and the context's ZAP handler (:func:`learner_proc.security.start_authenticator`)
+        decides which clients get in
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
                  stream_timeout: float = 600.0, log: LOG = _stderr,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None,
+                 curve: tuple[bytes, bytes] | None = None) -> None:
         self.learner = learner
         self.spec = arch_spec(learner.arch)
         self.once = once
@@ -81,6 +85,9 @@ class LearnerServer:
         self.sock.setsockopt(zmq.SNDHWM, 1000)
         self.sock.setsockopt(zmq.RCVHWM, 64)
         self.sock.setsockopt(zmq.MAXMSGSIZE, 1 << 30)
+        if curve:
+            self.sock.curve_server = True
+            self.sock.curve_publickey, self.sock.curve_secretkey = curve
         self.sock.bind(endpoint)
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.sessions: dict[bytes, Session] = {}

@@ -121,3 +121,17 @@ def test_matching_shapes(n_tracks, n_dets):
     matches, ur, uc = min_cost_matching(cost, 1.0)
     assert len(matches) == min(n_tracks, n_dets)
     assert len(matches) + len(ur) == n_tracks and len(matches) + len(uc) == n_dets
+
+
+def test_an_ended_track_lets_go_of_its_patch():
+    """Only live tracks are matched: an ended one keeps its rows and no patch or descriptor,
+    so a long run's memory does not grow with every track ever started (benchmarks/soak.py)."""
+    tr = Tracker(TrackerConfig(min_length=1))
+    big = np.ones((2, 64, 64, 3), np.uint8)
+    tr.update(1, np.ones((2, 4)), unit([1, 0], [0, 1]), big)
+    tr.update(2, np.zeros((0, 4)), np.zeros((0, 2), np.float32), big[:0])
+    tr.update(3, np.zeros((0, 4)), np.zeros((0, 2), np.float32), big[:0])
+    assert not tr.live and len(tr.ended) == 2
+    for t in tr.ended:
+        assert t.patch.nbytes == 0 and t.descriptor.nbytes == 0 and t.patch.base is None
+    assert [r[:2] for r in tr.results()] == [(1, 1), (1, 2)]

@@ -57,6 +57,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stream", default="tracker-0", help="stream id announced to the learner")
     p.add_argument("--learner-timeout", type=float, default=300.0,
                    help="seconds to wait for the learner before giving up")
+    p.add_argument("--curve-server-key", metavar="FILE",
+                   help="CURVE: the learner's public server.key (`python -m learner_proc "
+                        "keygen DIR`); with --curve-client-secret")
+    p.add_argument("--curve-client-secret", metavar="FILE",
+                   help="CURVE: this tracker's NAME.key_secret, whose public key is in the "
+                        "learner's allow-list")
     p.add_argument("--record", help="write every message this tracker sends and receives here")
     p.add_argument("--record-meta", default="{}", help=argparse.SUPPRESS)  # JSON, from launch.py
     return p.parse_args(argv)
@@ -98,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from shared import protocol as P
     from shared.archs import arch_spec
+    from shared.curve import ClientKeys, CurveError
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.link import LearnerError, LearnerLink
@@ -109,8 +116,14 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         seq_dirs = find_sequences(args.seq)
+        curve = None
+        if args.curve_server_key or args.curve_client_secret:
+            if not (args.curve_server_key and args.curve_client_secret and args.endpoint):
+                raise CurveError("--curve-server-key and --curve-client-secret go together, "
+                                 "with --endpoint")
+            curve = ClientKeys.load(args.curve_server_key, args.curve_client_secret)
         state = load_pretrained(args.model, args.weights, log=log)
-    except (MotFormatError, WeightsError) as exc:
+    except (MotFormatError, WeightsError, CurveError) as exc:
         log(f"error: {exc}")
         return 2
     log(f"precision: {precision} ({why}), device {device}, {torch_threads()} torch threads")
@@ -127,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,
                                                   patch_size=spec.patch_size, norm=spec.norm),
                            mode=args.mode, lag=args.lag, timeout=args.learner_timeout,
-                           record=recorder.write if recorder else None)
+                           record=recorder.write if recorder else None, curve=curve)
     out = Path(args.out)
     reports = []
     try:

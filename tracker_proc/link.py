@@ -31,6 +31,7 @@ import zmq
 from zmq.utils.monitor import recv_monitor_message
 
 from shared import protocol as P
+from shared.curve import ClientKeys
 
 # A learner that dies closes its connections at once; one that stalls (stopped, hung, its
 # machine gone) stops answering ZMTP heartbeats on the link's second, idle connection (on the
@@ -166,12 +167,13 @@ class LearnerLink:
     timeout : seconds to wait for the learner before giving up (deterministic waits, handshake)
     record : called with ``(direction, parts, seq, frame, model_version)`` for every message
         in or out, ``frame`` being the last frame sent and ``model_version`` the one in use
+    curve : keys for a CURVE learner (PROTOCOL.md §13), applied to both connections
     """
 
     def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
                  lag: int = 8, timeout: float = 300.0,
                  record: Callable[[str, list, str, int, int], None] | None = None,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, curve: ClientKeys | None = None) -> None:
         if mode not in POLICIES:
             raise ValueError(f"mode must be deterministic or async, not {mode!r}")
         self.hello = hello
@@ -186,6 +188,8 @@ class LearnerLink:
         self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
         self.sock.setsockopt(zmq.RCVHWM, 1000)
         self.sock.setsockopt(zmq.SNDTIMEO, 1000)  # blocking sends wait in slices (_send)
+        if curve:
+            curve.apply(self.sock)
         self.sock.connect(endpoint)
         # The pulse carries no message; its connection events tell a learner that died or
         # stalled from one that is just busy.
@@ -193,8 +197,12 @@ class LearnerLink:
         self._pulse.setsockopt(zmq.LINGER, 0)
         self._pulse.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
         self._pulse.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        if curve:
+            curve.apply(self._pulse)
         self._monitor = self._pulse.get_monitor_socket(zmq.EVENT_CONNECTED
-                                                       | zmq.EVENT_DISCONNECTED)
+                                                       | zmq.EVENT_DISCONNECTED
+                                                       | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+                                                       | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL)
         self._pulse.connect(endpoint)
         self._poller = zmq.Poller()
         self._poller.register(self.sock, zmq.POLLIN)
@@ -235,6 +243,9 @@ class LearnerLink:
             event = recv_monitor_message(self._monitor)["event"]
             if event == zmq.EVENT_CONNECTED:
                 self._connected = True
+            elif event in (zmq.EVENT_HANDSHAKE_FAILED_AUTH, zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL):
+                self._lose("the learner refused this tracker's ZMTP handshake (CURVE keys "
+                           "missing, wrong or not in its allow-list?)")
             elif event == zmq.EVENT_DISCONNECTED and self._connected:
                 self._lose("the connection to the learner closed (it exited, or answered no "
                            f"heartbeat for {HEARTBEAT_TIMEOUT_MS / 1000:.0f} s)")

@@ -35,6 +35,13 @@ class Track:
     def __len__(self) -> int:
         return len(self.frames)
 
+    def end(self) -> None:
+        """Let go of the patch and descriptor, which only a live track is matched with: an
+        ended track is kept for the results only, and its patch (a view that holds its whole
+        frame's patches) would otherwise grow the tracker's memory with every track ever made."""
+        self.patch = self.patch[:0].copy()
+        self.descriptor = self.descriptor[:0].copy()
+
     def add(self, frame: int, box: np.ndarray, descriptor: np.ndarray, patch: np.ndarray) -> None:
         self.frames.append(frame)
         self.boxes.append(np.asarray(box[:4], dtype=np.float64))

@@ -46,6 +46,7 @@ class Tracker:
             if i in unmatched_tracks:
                 track.misses += 1
                 if track.misses > self.config.max_misses:
+                    track.end()
                     self.ended.append(track)
                     continue
             survivors.append(track)
