@@ -8,6 +8,10 @@
 The learner listens on a private IPC endpoint; the tracker streams every frame's patches to it
 and applies the weights it publishes between frames. With ``--no-learning`` no learner is
 started and the pretrained descriptor is used throughout.
+
+Ctrl-C or SIGTERM stops both processes: the tracker writes what it tracked of the sequence in
+progress to ``OUT/SEQ.partial.txt``, and the private socket folder is removed; a second Ctrl-C
+stops them at once.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -80,10 +86,13 @@ def main(argv: list[str] | None = None) -> int:
                    "--mode", args.mode, "--lag", str(args.lag), *_common(args)]
     if args.max_frames is not None:
         tracker_cmd += ["--max-frames", str(args.max_frames)]
+    shutdown = _Shutdown()
     if args.no_learning:
-        return subprocess.call(tracker_cmd, env=env)
+        tracker = shutdown.spawn(tracker_cmd, env)
+        return shutdown.status(tracker.wait())
 
     with tempfile.TemporaryDirectory(prefix="delta-") as tmp:
+        shutdown.folder = tmp
         endpoint = f"ipc://{tmp}/learner.sock"
         learner_cmd = [sys.executable, "-m", "learner_proc", "--endpoint", endpoint, "--once",
                        *_common(args)]
@@ -101,16 +110,60 @@ def main(argv: list[str] | None = None) -> int:
             # both command lines so that a replay can re-create the run.
             meta = {"learner": learner_cmd[3:], "tracker": tracker_cmd[3:]}
             tracker_cmd += ["--record", args.record, "--record-meta", json.dumps(meta)]
-        learner = subprocess.Popen(learner_cmd, env=env)
-        tracker = subprocess.Popen([*tracker_cmd, "--endpoint", endpoint], env=env)
+        learner = shutdown.spawn(learner_cmd, env)
+        tracker = shutdown.spawn([*tracker_cmd, "--endpoint", endpoint], env)
         try:
             rc = _supervise(tracker, learner)
         finally:
             if tracker.poll() is None:
                 tracker.kill()
                 tracker.wait()
-            _stop(learner, graceful=args.mode == "deterministic")
-    return rc
+            _stop(learner, graceful=args.mode == "deterministic" and not shutdown.signum)
+    return shutdown.status(rc)
+
+
+class _Shutdown:
+    """Children in sessions of their own, so that a terminal's Ctrl-C reaches launch.py alone,
+    which then stops them once, in order: the first SIGINT or SIGTERM sends SIGTERM to each
+    child (the tracker unwinds, writes ``SEQ.partial.txt`` and says bye; the learner stops), and
+    launch.py waits for them as usual; a second one kills them, removes the socket folder and
+    exits at once. Every child must come from :meth:`spawn` to be stopped."""
+
+    def __init__(self) -> None:
+        self.children: list[subprocess.Popen] = []
+        self.signum = 0
+        self.folder: str | None = None  # the private socket folder, removed on a hard stop
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    def spawn(self, cmd: list[str], env: dict) -> subprocess.Popen:
+        if self.signum:  # stopped before this child started
+            sys.exit(self.status(0))
+        proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+        self.children.append(proc)
+        return proc
+
+    def status(self, rc: int) -> int:
+        """The exit status: 128 + the signal when stopped by one, else ``rc``."""
+        return 128 + self.signum if self.signum else rc
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        name = signal.Signals(signum).name
+        if self.signum:
+            for proc in self.children:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+            if self.folder:
+                shutil.rmtree(self.folder, ignore_errors=True)
+            print(f"[launch] {name} again: stopped at once", file=sys.stderr, flush=True)
+            os._exit(128 + signum)
+        self.signum = signum
+        print(f"[launch] {name}: stopping; the sequence in progress goes to SEQ.partial.txt "
+              "(again to stop at once)", file=sys.stderr, flush=True)
+        for proc in reversed(self.children):  # the tracker first: it was started last
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
 
 
 def _supervise(tracker: subprocess.Popen, learner: subprocess.Popen) -> int:

@@ -1,0 +1,92 @@
+"""Ctrl-C and SIGTERM on launch.py: both processes stop, the sequence in progress is kept in
+``SEQ.partial.txt``, no process or socket file is left behind; a second Ctrl-C stops at once.
+
+launch.py runs in a session of its own (as a shell runs a job), with ``TMPDIR`` pointing at a
+folder of the test's, so that its private socket folder can be watched.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tools.synth import make_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+FRAMES = 400  # far more than the test lets it track
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory) -> Path:
+    return make_sequence(tmp_path_factory.mktemp("data"), name="STOP", num_frames=FRAMES,
+                         num_objects=3, width=320, height=240, seed=4, det_miss_rate=0.0,
+                         false_positive_rate=0.0)
+
+
+def children(pid: int) -> list[int]:
+    return [int(c) for task in Path(f"/proc/{pid}/task").iterdir()
+            for c in (task / "children").read_text().split()]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie has exited; it only waits for its parent to read its status.
+    return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+
+
+def start(seq_dir: Path, tmp_path: Path) -> tuple[subprocess.Popen, Path, Path]:
+    tmp, log = tmp_path / "tmp", tmp_path / "log.txt"
+    tmp.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmp), PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "launch.py"), "--seq", str(seq_dir), "--out",
+         str(tmp_path / "out"), "--threads", "1", "--precision", "fp32"],
+        env=env, stdout=subprocess.DEVNULL, stderr=log.open("w"), start_new_session=True)
+    deadline = time.monotonic() + 180
+    while "connected" not in log.read_text():  # the learner greeted the tracker
+        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.2)
+    return proc, tmp, log
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_both_and_keeps_what_was_tracked(sig, seq_dir, tmp_path):
+    proc, tmp, log = start(seq_dir, tmp_path)
+    kids = children(proc.pid)
+    assert len(kids) == 2 and list(tmp.glob("delta-*/learner.sock"))
+    time.sleep(10)  # some frames tracked: tracks of 12 patches need 12 frames
+    proc.send_signal(sig)
+    assert proc.wait(60) == 128 + sig
+    text = log.read_text()
+    assert not [k for k in kids if alive(k)]  # no orphan
+    assert not list(tmp.glob("delta-*")) and not list(tmp.rglob("*.sock"))  # no socket left
+    partial = tmp_path / "out" / "STOP.partial.txt"
+    stopped = int(text.split("STOP: interrupted after frame ")[1].split(";")[0])
+    assert 0 < stopped < FRAMES and partial.exists(), text
+    rows = partial.read_text().splitlines()
+    assert all(int(r.split(",")[0]) <= stopped for r in rows)
+    assert bool(rows) == (stopped >= 12)
+    assert not (tmp_path / "out" / "STOP.txt").exists()
+
+
+def test_a_second_ctrl_c_stops_at_once(seq_dir, tmp_path):
+    proc, tmp, _ = start(seq_dir, tmp_path)
+    kids = children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(10) == 130
+    assert time.monotonic() - t0 < 5
+    time.sleep(0.5)  # the killed children, reparented, are reaped
+    assert not [k for k in kids if alive(k)]
+    assert not list(tmp.glob("delta-*")) and not list(tmp.rglob("*.sock"))
