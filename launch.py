@@ -33,7 +33,13 @@ ROOT = Path(__file__).resolve().parent
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="launch.py", description=__doc__.split("\n\n")[0])
+        prog="launch.py", description=__doc__.split("\n\n")[0],
+        epilog="Exit status: 0 done; 2 bad input (named with its file and line or frame; what "
+               "was tracked of the sequence is in OUT/SEQ.partial.txt; README.md lists every "
+               "case); 3 the learner refused the stream; 130/143 stopped by Ctrl-C/SIGTERM "
+               "(the sequence in progress in OUT/SEQ.partial.txt; a second Ctrl-C stops at "
+               "once). A learner on another machine: see python -m learner_proc --help "
+               "(CURVE keys, keygen) and docs/PROTOCOL.md section 13.")
     add_tracker_args(p, seq_required=False)
     p.add_argument("--no-learning", action="store_true",
                    help="ablation: no learner, the pretrained descriptor throughout")

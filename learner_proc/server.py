@@ -42,6 +42,16 @@ def _stderr(line: str) -> None:
     print(f"[learner] {line}", file=sys.stderr, flush=True)
 
 
+def _source_fd(part: zmq.Frame) -> int:
+    """The file descriptor of the connection a message came in on (-1 when unknown: inproc,
+    or a libzmq without the deprecated ``ZMQ_SRCFD``, where only bye, silence and unreachable
+    sends end a session)."""
+    try:
+        return int(part.get(zmq.SRCFD))
+    except (zmq.ZMQError, AttributeError, ValueError):
+        return -1
+
+
 @dataclass
 class Session:
     """One connected stream as the learner sees it."""
@@ -128,7 +138,7 @@ class LearnerServer:
                     identity = parts[0].bytes
                     self.handle(identity, parts[1:])
                     if identity in self.sessions and self.sessions[identity].fd is None:
-                        self.sessions[identity].fd = parts[0].get(zmq.SRCFD)
+                        self.sessions[identity].fd = _source_fd(parts[0])
             # On a timer, not only when idle: a busy learner must still drop silent streams.
             if time.monotonic() >= next_expiry:
                 self._expire_silent()
