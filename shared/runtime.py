@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import platform
 
@@ -34,6 +36,32 @@ def configure_torch(device: str, threads: int, seed: int, share: bool = True) ->
     torch.use_deterministic_algorithms(True, warn_only=False)
     torch.backends.cudnn.benchmark = False
     return resolve_device(device)
+
+
+def release_free_memory() -> None:
+    """Hand the allocator's free heap pages back to the system (glibc's ``malloc_trim``; a
+    no-op elsewhere).
+
+    A weight swap frees some 10 MB of temporaries in the middle of the heap. glibc keeps freed
+    heap memory for reuse and, once a large block has been freed, serves blocks of that size
+    from the heap instead of fresh mappings (its dynamic mmap threshold), so the heap fragments
+    and the tracker's resident memory grew by about 180 KB a frame with learning (measured with
+    ``benchmarks/soak.py``: 819 to 1902 MiB over 6000 frames). Trimming after each swap keeps it
+    flat at no measurable cost; a fixed low mmap threshold did too, but cost 50% more CPU time.
+    """
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
+
+
+def _glibc() -> ctypes.CDLL | None:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return libc if hasattr(libc, "malloc_trim") else None
+    except OSError:
+        return None
+
+
+_LIBC = _glibc()
 
 
 def cpu_flags() -> set[str]:

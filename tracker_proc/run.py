@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from shared.archs import arch_spec
 from shared.config import TrackerConfig
+from shared.runtime import release_free_memory
 from tracker_proc.describer import HotSwapDescriber
 from tracker_proc.link import LearnerLink
 from tracker_proc.metrics import evaluate
@@ -127,6 +128,8 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                                              "digest": weights.digest})
                         with watch("redescribe"):
                             tracker.redescribe(describer.describe)
+                        with watch("trim"):  # a swap's temporaries would fragment the heap
+                            release_free_memory()
             with watch("describe"):
                 descriptors = describer.describe(patches)
             with watch("associate"):
