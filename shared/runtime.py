@@ -47,7 +47,8 @@ def release_free_memory() -> None:
     from the heap instead of fresh mappings (its dynamic mmap threshold), so the heap fragments
     and the tracker's resident memory grew by about 180 KB a frame with learning (measured with
     ``benchmarks/soak.py``: 819 to 1902 MiB over 6000 frames). Trimming after each swap keeps it
-    flat at no measurable cost; a fixed low mmap threshold did too, but cost 50% more CPU time.
+    flat (844 to 870 MiB over 20,000 frames) for about 16 ms a swap, 0.75 ms a frame on average
+    there; a fixed low mmap threshold (64 KiB) kept it flat too, but cost 50% more CPU time.
     """
     if _LIBC is not None:
         _LIBC.malloc_trim(0)
