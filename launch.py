@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -37,7 +38,14 @@ ROOT = Path(__file__).resolve().parent
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="launch.py", description=__doc__.split("\n\n")[0])
+        prog="launch.py", description=__doc__.split("\n\n")[0],
+        epilog="Exit status: 0 done; 2 bad input (named with its file and line or frame; what "
+               "was tracked of the sequence is in OUT/SEQ.partial.txt; README.md lists every "
+               "case); 3 the learner refused the stream; 130/143 stopped by Ctrl-C/SIGTERM "
+               "(the sequence in progress in OUT/SEQ.partial.txt; a camera run's results "
+               "written as at its end; a second Ctrl-C stops at once). A learner on another "
+               "machine: see python -m learner_proc --help (CURVE keys, keygen) and "
+               "docs/PROTOCOL.md section 13.")
     add_tracker_args(p, seq_required=False)
     p.add_argument("--no-learning", action="store_true",
                    help="ablation: no learner, the pretrained descriptor throughout")
@@ -117,16 +125,12 @@ def main(argv: list[str] | None = None) -> int:
                    *output_flags(args)]
     if args.max_frames is not None:
         tracker_cmd += ["--max-frames", str(args.max_frames)]
-    live = args.camera is not None
-    if live:
-        # Ctrl-C ends a camera run: the terminal's SIGINT reaches the tracker, which then writes
-        # its results; the learner (in a session of its own, out of the terminal's reach)
-        # answers its last frames, and this process waits for both.
-        signal.signal(signal.SIGINT, lambda *_: None)
+    shutdown = _Shutdown(live=args.camera is not None)
     if args.no_learning:
-        return subprocess.call(tracker_cmd, env=env)
+        return shutdown.status(shutdown.spawn(tracker_cmd, env).wait())
 
     with tempfile.TemporaryDirectory(prefix="delta-") as tmp:
+        shutdown.folder = tmp
         endpoint = f"ipc://{tmp}/learner.sock"
         learner_cmd = [sys.executable, "-m", "learner_proc", "--endpoint", endpoint, "--once",
                        *_common(args)]
@@ -159,19 +163,19 @@ def main(argv: list[str] | None = None) -> int:
             [*learner_cmd, *run_only], env, restarts=args.learner_restarts,
             backoff=args.restart_backoff, again=["--resume"],
             first_only=["--fault-at-frame", args.learner_fault] if args.learner_fault else [],
-            new_session=live)
+            spawn=shutdown.spawn)
         tracker_cmd += ["--endpoint", endpoint]
         if args.learner_restarts:
             tracker_cmd += ["--reconnect-wait", str(reconnect_wait(args))]
-        tracker = subprocess.Popen(tracker_cmd, env=env)
+        tracker = shutdown.spawn(tracker_cmd, env)
         try:
             rc = _supervise(tracker, learner)
         finally:
             if tracker.poll() is None:
                 tracker.kill()
                 tracker.wait()
-            learner.stop(graceful=args.mode == "deterministic")
-    return rc
+            learner.stop(graceful=args.mode == "deterministic" and not shutdown.signum)
+    return shutdown.status(rc)
 
 
 def reconnect_wait(args: argparse.Namespace) -> float:
@@ -190,6 +194,60 @@ def _supervise(tracker: subprocess.Popen, learner: LearnerSupervisor) -> int:
         except subprocess.TimeoutExpired:
             pass
         learner.poll()
+
+
+class _Shutdown:
+    """Children in sessions of their own, so that a terminal's Ctrl-C reaches launch.py alone,
+    which then stops them once, in order: the first SIGINT or SIGTERM sends SIGTERM to each
+    child (the tracker unwinds, writes ``SEQ.partial.txt`` and says bye; the learner stops), and
+    launch.py waits for them as usual; a second one kills them, removes the socket folder and
+    exits at once. A camera run (``live``) has no end of its own: the first signal sends the
+    tracker SIGINT, which ends the stream there and writes the results as at any end, and the
+    learner exits after the tracker's bye. Every child must come from :meth:`spawn`."""
+
+    def __init__(self, live: bool = False) -> None:
+        self.live = live
+        self.children: list[subprocess.Popen] = []
+        self.signum = 0
+        self.folder: str | None = None  # the private socket folder, removed on a hard stop
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    def spawn(self, cmd: list[str], env: dict) -> subprocess.Popen:
+        if self.signum:  # stopped before this child started
+            sys.exit(self.status(0))
+        proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+        self.children.append(proc)
+        return proc
+
+    def status(self, rc: int) -> int:
+        """The exit status: 128 + the signal when stopped by one (a camera run: ``rc``)."""
+        return 128 + self.signum if self.signum and not self.live else rc
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        name = signal.Signals(signum).name
+        if self.signum:
+            for proc in self.children:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+            if self.folder:
+                shutil.rmtree(self.folder, ignore_errors=True)
+            print(f"[launch] {name} again: stopped at once", file=sys.stderr, flush=True)
+            os._exit(128 + signum)
+        self.signum = signum
+        if self.live:
+            print(f"[launch] {name}: ending the camera run (again to stop at once)",
+                  file=sys.stderr, flush=True)
+            tracker = self.children[-1]  # started last
+            if tracker.poll() is None:
+                tracker.send_signal(signal.SIGINT)
+            return
+        print(f"[launch] {name}: stopping; the sequence in progress goes to SEQ.partial.txt "
+              "(again to stop at once)", file=sys.stderr, flush=True)
+        for proc in reversed(self.children):  # the tracker first: it was started last
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
 
 
 if __name__ == "__main__":

@@ -38,22 +38,23 @@ class LearnerSupervisor:
     backoff : seconds before the first restart, doubling each time
     first_only : arguments for the first start only (fault injection in tests)
     again : arguments for every restart (``--resume``)
-    new_session : start each learner in a session of its own (out of the terminal's Ctrl-C)
+    spawn : starts a process from ``(cmd, env)`` (default: :class:`subprocess.Popen`);
+        launch.py's puts each child in a session of its own and stops it on Ctrl-C
     """
 
     def __init__(self, cmd: list[str], env: dict, *, restarts: int = 3, backoff: float = 1.0,
                  first_only: list[str] | None = None, again: list[str] | None = None,
-                 new_session: bool = False, log: Callable[[str], None] = _log) -> None:
+                 spawn: Callable[[list[str], dict], subprocess.Popen] | None = None,
+                 log: Callable[[str], None] = _log) -> None:
         self.cmd, self.env = cmd, env
-        self.new_session = new_session
+        self.spawn = spawn or (lambda c, e: subprocess.Popen(c, env=e))
         self.restarts, self.backoff = restarts, backoff
         self.again = again or []
         self.log = log
         self.restarted = 0
         self._due: float | None = None  # when the pending restart starts
         self._done = False  # exited for good: told, nothing more to do
-        self.proc = subprocess.Popen([*cmd, *(first_only or [])], env=env,
-                                     start_new_session=new_session)
+        self.proc = self.spawn([*cmd, *(first_only or [])], env)
 
     def poll(self) -> None:
         """Call now and then while the tracker runs: notices a death, restarts when due."""
@@ -64,8 +65,7 @@ class LearnerSupervisor:
                 self._due = None
                 self.restarted += 1
                 self.log(f"restarting the learner ({self.restarted} of {self.restarts})")
-                self.proc = subprocess.Popen([*self.cmd, *self.again], env=self.env,
-                                             start_new_session=self.new_session)
+                self.proc = self.spawn([*self.cmd, *self.again], self.env)
             return
         code = self.proc.poll()
         if code is None:

@@ -106,6 +106,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "lost learner never acknowledged, and at a sequence start); async looks "
                         "at every frame without waiting. 0 (default): a lost learner stays "
                         "lost. launch.py sets it when it restarts learners")
+    p.add_argument("--curve-server-key", metavar="FILE",
+                   help="CURVE: the learner's public server.key (`python -m learner_proc "
+                        "keygen DIR`); with --curve-client-secret")
+    p.add_argument("--curve-client-secret", metavar="FILE",
+                   help="CURVE: this tracker's NAME.key_secret, whose public key is in the "
+                        "learner's allow-list")
     p.add_argument("--record", help="write every message this tracker sends and receives here")
     p.add_argument("--record-meta", default="{}", help=argparse.SUPPRESS)  # JSON, from launch.py
     p.add_argument("--learner-trace", help=argparse.SUPPRESS)  # for --plots, from launch.py
@@ -133,16 +139,30 @@ def summary_line(report) -> str:
     return ", ".join(parts)
 
 
+def _stop_on_signal(signum: int, _frame: object) -> None:
+    """SIGTERM and SIGINT unwind like an exception (exit status 128 + signal), so the rows
+    tracked so far reach <name>.partial.txt and the learner gets its bye; a second one of
+    either ends the process at once. SIGINT is a KeyboardInterrupt, which ends a camera run
+    as its natural end would (:func:`tracker_proc.run.track_sequence`)."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_DFL)
+    print(f"[tracker] {signal.Signals(signum).name}: stopping", file=sys.stderr, flush=True)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    # SIGTERM unwinds like an exception, so the rows tracked so far reach <name>.partial.txt.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _stop_on_signal)
     device = configure_torch(args.device, args.threads, args.seed, share=bool(args.endpoint))
     precision, why = resolve_precision(args.precision, device)
     from torch import get_num_threads as torch_threads
 
     from shared import protocol as P
     from shared.archs import arch_spec
+    from shared.curve import ClientKeys, CurveError
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.detector import DetectorError
@@ -158,11 +178,17 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         seq_dirs = find_sequences(args.seq) if args.seq else []
+        curve = None
+        if args.curve_server_key or args.curve_client_secret:
+            if not (args.curve_server_key and args.curve_client_secret and args.endpoint):
+                raise CurveError("--curve-server-key and --curve-client-secret go together, "
+                                 "with --endpoint")
+            curve = ClientKeys.load(args.curve_server_key, args.curve_client_secret)
         state = load_pretrained(args.model, args.weights, log=log)
         # Opening a source builds its detector: a missing one fails here, before tracking.
         openers = [lambda d=d: load_sequence(d) for d in seq_dirs] + \
             open_videos(args, str(device), log)
-    except (MotFormatError, WeightsError) as exc:
+    except (MotFormatError, WeightsError, CurveError) as exc:
         log(f"error: {exc}")
         return 2
     if (args.video or args.camera is not None) and not args.det:
@@ -183,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                                                   patch_size=spec.patch_size, norm=spec.norm),
                            mode=args.mode, lag=args.lag, timeout=args.learner_timeout,
                            record=recorder.write if recorder else None,
-                           reconnect_wait=args.reconnect_wait)
+                           reconnect_wait=args.reconnect_wait, curve=curve)
     out = Path(args.out)
     reports = []
     try:
@@ -191,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             link.connect()
         for open_seq in openers:
             seq = open_seq()
+            for note in getattr(seq, "notes", ()):  # input faults tolerated (skipped, sorted)
+                log(f"warning: {note}")
             try:
                 rules = tracker_config(args)
                 sinks = make_sinks(args, seq, out, several=len(openers) > 1,
@@ -211,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     except LearnerError as exc:
         log(f"error: {exc}")
         return 3
+    except KeyboardInterrupt:
+        return 128 + signal.SIGINT
     finally:
         if link:
             link.close()

@@ -54,6 +54,7 @@ import zmq
 from zmq.utils.monitor import recv_monitor_message
 
 from shared import protocol as P
+from shared.curve import ClientKeys
 
 # A learner that dies closes its connections at once; one that stalls (stopped, hung, its
 # machine gone) stops answering ZMTP heartbeats on the link's second, idle connection (on the
@@ -198,12 +199,14 @@ class LearnerLink:
         in or out, ``frame`` being the last frame sent and ``model_version`` the one in use
     reconnect_wait : seconds to wait for a restarted learner (module docstring); 0: a lost
         learner stays lost
+    curve : keys for a CURVE learner (PROTOCOL.md §13), applied to both connections
     """
 
     def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
                  lag: int = 8, timeout: float = 300.0,
                  record: Callable[[str, list, str, int, int], None] | None = None,
-                 context: zmq.Context | None = None, reconnect_wait: float = 0.0) -> None:
+                 context: zmq.Context | None = None, reconnect_wait: float = 0.0,
+                 curve: ClientKeys | None = None) -> None:
         if mode not in POLICIES:
             raise ValueError(f"mode must be deterministic or async, not {mode!r}")
         self.hello = hello
@@ -215,6 +218,7 @@ class LearnerLink:
         self.stats = LinkStats()
         self.endpoint = endpoint
         self.reconnect_wait = reconnect_wait
+        self.curve = curve
         self._ctx = context or zmq.Context.instance()
         self._open()
         self.seq: str | None = None
@@ -267,6 +271,8 @@ class LearnerLink:
         self.sock.setsockopt(zmq.SNDHWM, QUEUE_FRAMES)
         self.sock.setsockopt(zmq.RCVHWM, 1000)
         self.sock.setsockopt(zmq.SNDTIMEO, 1000)  # blocking sends wait in slices (_send)
+        if self.curve:
+            self.curve.apply(self.sock)
         self.sock.connect(self.endpoint)
         # The pulse carries no message; its connection events tell a learner that died or
         # stalled from one that is just busy, and a restarted one that answers (a completed
@@ -275,8 +281,11 @@ class LearnerLink:
         self._pulse.setsockopt(zmq.LINGER, 0)
         self._pulse.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
         self._pulse.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        if self.curve:
+            self.curve.apply(self._pulse)
         self._monitor = self._pulse.get_monitor_socket(
-            zmq.EVENT_CONNECTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED)
+            zmq.EVENT_CONNECTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED
+            | zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL)
         self._pulse.connect(self.endpoint)
         self._poller = zmq.Poller()
         self._poller.register(self.sock, zmq.POLLIN)
@@ -297,6 +306,9 @@ class LearnerLink:
                 self._connected = True
             elif event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
                 self._answered = True
+            elif event in (zmq.EVENT_HANDSHAKE_FAILED_AUTH, zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL):
+                self._lose("the learner refused this tracker's ZMTP handshake (CURVE keys "
+                           "missing, wrong or not in its allow-list?)")
             elif event == zmq.EVENT_DISCONNECTED:
                 if self._connected and not self._offline:
                     self._lose("the connection to the learner closed (it exited, or answered "

@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from shared.archs import arch_spec
 from shared.config import HybridConfig, TrackerConfig
+from shared.runtime import release_free_memory
 from tracker_proc.describer import HotSwapDescriber
 from tracker_proc.draw import FrameView
 from tracker_proc.hybrid import HybridTracker
@@ -35,6 +36,10 @@ class SequenceReport:
     frames: int = 0
     detections: int = 0
     empty_boxes: int = 0  # boxes with nothing left inside the image after clipping
+    # det.txt rows left out when the sequence was loaded (motio.load_sequence): zero or negative
+    # width or height; a frame after the last image.
+    invalid_boxes: int = 0
+    rows_beyond_end: int = 0
     seconds: float = 0.0
     fps: float = 0.0
     tracks: int = 0
@@ -67,6 +72,10 @@ class SequenceReport:
     results: str = ""
 
 
+def _warn(line: str) -> None:
+    print(f"[tracker] {line}", file=sys.stderr, flush=True)
+
+
 def make_tracker(config: TrackerConfig | HybridConfig | None, frame_rate: float,
                  ) -> Tracker | HybridTracker:
     """The tracker a config is for: the paper's (``TrackerConfig``, the default) or the hybrid
@@ -85,8 +94,9 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
     when the sequence has ground truth, and ``.run.json``).
 
-    If a frame cannot be read, the rows tracked so far go to ``<name>.partial.txt`` before the
-    error propagates, so no finished work is lost. A source whose ``read_frame`` returns None
+    If a frame cannot be read, or the run is interrupted (SIGTERM, Ctrl-C) before the results are
+    written, the rows tracked so far go to ``<name>.partial.txt`` before the exception
+    propagates, so no finished work is lost. A source whose ``read_frame`` returns None
     has ended (a video); a live one (``seq.live``, a camera) also ends on Ctrl-C, with its
     results written as for any other end.
 
@@ -97,7 +107,10 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     patch_size = arch_spec(describer.arch).patch_size
     tracker = make_tracker(config, seq.info.frame_rate)
-    report = SequenceReport(sequence=seq.name, precision=describer.precision)
+    report = SequenceReport(sequence=seq.name, precision=describer.precision,
+                            invalid_boxes=getattr(seq, "skipped", {}).get("invalid_boxes", 0),
+                            rows_beyond_end=getattr(seq, "skipped", {}).get("rows_beyond_end",
+                                                                            0))
     if describer.reset():
         report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
     if link:
@@ -129,6 +142,11 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("crop"):
                 patches, kept = crop_patches(image, dets, patch_size)
             boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
+            if len(kept) < len(dets) and not report.empty_boxes:
+                outside = dets[np.setdiff1d(np.arange(len(dets)), kept)[0], :4]
+                _warn(f"{seq.name} frame {frame}: box {', '.join(f'{v:g}' for v in outside)} "
+                      f"lies outside the {image.shape[1]}x{image.shape[0]} image: skipped "
+                      "(these are counted in run.json empty_boxes)")
             scores = dets[kept, 4] if len(kept) else np.zeros(0)
             report.detections += len(dets)
             report.empty_boxes += len(dets) - len(kept)
@@ -151,6 +169,8 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                                              "digest": weights.digest})
                         with watch("redescribe"):
                             tracker.redescribe(describer.describe)
+                        with watch("trim"):  # a swap's temporaries would fragment the heap
+                            release_free_memory()
             with watch("describe"):
                 descriptors = describer.describe(patches)
             with watch("associate"):
@@ -168,20 +188,23 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             if not bar.disable:
                 bar.set_postfix(fps=f"{fps:.1f}", steps=steps, refresh=False)
             watch.lap(marked=swapped)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if not getattr(seq, "live", False):
-            _failed(out_dir, seq, tracker, sinks)
+            _failed(out_dir, seq, tracker, sinks, report.frames, exc)
             raise
-        print(f"[tracker] {seq.name}: stopped after frame {report.frames}", file=sys.stderr,
-              flush=True)
-    except BaseException:
-        _failed(out_dir, seq, tracker, sinks)
+        _warn(f"{seq.name}: stopped after frame {report.frames}")
+    except BaseException as exc:  # an unreadable frame, SIGTERM: keep what was tracked
+        _failed(out_dir, seq, tracker, sinks, report.frames, exc)
         raise
     # The tracker's own throughput: the learner's summary may take a moment more.
     report.seconds = time.perf_counter() - start
     report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
+    try:
+        done = link.end_sequence(report.frames) if link else None
+    except BaseException as exc:  # interrupted while waiting for the summary
+        _failed(out_dir, seq, tracker, sinks, report.frames, exc)
+        raise
     if link:
-        done = link.end_sequence(report.frames)
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
         report.resent = link.stats.resent - resent0
@@ -215,9 +238,13 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     return report
 
 
-def _failed(out_dir: Path, seq, tracker: Tracker, sinks: Seq) -> None:
+def _failed(out_dir: Path, seq, tracker: Tracker | HybridTracker, sinks: Seq, frames: int,
+            exc: BaseException) -> None:
     """Keep what a failed run tracked: the rows in ``<name>.partial.txt``, the sinks closed."""
-    write_results(out_dir / f"{seq.name}.partial.txt", tracker.results())
+    partial = out_dir / f"{seq.name}.partial.txt"
+    write_results(partial, tracker.results())
+    why = "interrupted" if isinstance(exc, (SystemExit, KeyboardInterrupt)) else "failed"
+    _warn(f"{seq.name}: {why} after frame {frames}; what was tracked is in {partial}")
     for sink in sinks:
         with contextlib.suppress(Exception):  # the run's own error is the one to report
             sink.close(None)
