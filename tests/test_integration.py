@@ -84,7 +84,7 @@ def test_learner_publishes_and_tracker_swaps_between_frames(recorded_run):
     # Where the time went (machine-dependent, so only its shape is checked).
     assert len(report["swap_ms"]) == len(swaps) and len(report["swap_delay_ms"]) >= len(swaps)
     assert set(report["stage_ms"]) == {"decode", "crop", "wire", "learner_wait", "swap",
-                                       "redescribe", "describe", "associate"}
+                                       "redescribe", "trim", "describe", "associate"}
     assert {"p50", "p99", "marked_p50", "unmarked_p50"} <= set(report["frame_ms"])
     patches = report["detections"] - report["empty_boxes"]
     assert patches > 0 and report["wire_bytes"] > patches * 227 * 227 * 3

@@ -133,7 +133,10 @@ def test_killed_tracker_frees_its_session_and_buffers(served):
             tracker.kill()
             tracker.wait()
     assert took < 2  # the connection's closing, not the 3600 s silence timeout
-    assert any("'doomed': its connection closed" in line for line in log), log
+    # Either way the closed connection is what ended it: its close event, or (when a frame it
+    # had queued is answered first) the reply that cannot be routed to it any more.
+    assert any("'doomed': its connection closed" in line or "stream 'doomed' closed" in line
+               for line in log), log
     # What the learner holds is the surviving stream's alone, and that stream goes on.
     assert buffer_bytes(learner) == buffer_bytes(learner, "other")
     assert [s.hello.stream for s in server.sessions.values()] == ["other"]
