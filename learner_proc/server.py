@@ -186,10 +186,15 @@ class LearnerServer:
                 # ACCEPTED on a session's fd: the fd was reused, so its connection closed too.
                 self.log(f"stream {self.sessions[ident].hello.stream!r}: its connection "
                          "closed (the tracker exited or its connection broke)")
-                self._close(ident)
-                self._gone[ident] = None
-                while len(self._gone) > MAX_GONE:
-                    self._gone.popitem(last=False)
+                self._release(ident)
+
+    def _release(self, identity: bytes) -> None:
+        """End the session of a connection that closed; what it had queued is dropped quietly
+        (:meth:`handle`), not refused."""
+        self._close(identity)
+        self._gone[identity] = None
+        while len(self._gone) > MAX_GONE:
+            self._gone.popitem(last=False)
 
     def _expire_silent(self) -> None:
         now = time.monotonic()
@@ -211,7 +216,8 @@ class LearnerServer:
             if exc.errno != zmq.EHOSTUNREACH:
                 raise
             self.dropped_sends += 1
-            self._close(identity)
+            # Its connection closed before its close event was read: same as that event.
+            self._release(identity)
 
     def refuse(self, identity: bytes, code: str, message: str, about: str) -> None:
         self.errors += 1
