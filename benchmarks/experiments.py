@@ -6,11 +6,15 @@
         [--no-ray]
 
 Every cell is one independent ``launch.py`` run in deterministic mode with its own folder,
-``OUT/cells/<sequence>/<model>/<variant>[/<axis>]/seed<S>/``. A cell that finished holds a
-``DONE`` file (its metrics and fps) and is never run again; one that failed holds ``FAILED`` (exit
-status, the end of its log), is reported, and runs again on the next invocation. When every cell
-is done the grid writes ``OUT/table.md`` (mean ± std over seeds of MOTA, IDF1, HOTA, IDSW and the
-tracker's fps), ``OUT/cells.csv`` (one row per cell) and, with matplotlib, ``OUT/bars.png``.
+``OUT/cells/<sequence>-<hash>/<model>/<variant>[/<axis>]/seed<S>/`` (``<sequence>``: the name
+the tracker gives its outputs, ``seqinfo.ini``'s; ``<hash>``: of the sequence's path, so two
+folders of one name never share cells). A cell that finished holds a ``DONE`` file (its metrics,
+fps and ``launch.py`` arguments) and is not run again while its arguments stay the same (other
+``--max-frames``, ``--axis`` flags or ``--cpus-per-cell`` run it again); one that failed holds
+``FAILED`` (exit status, the end of its log), is reported, and runs again on the next
+invocation. When every cell is done the grid writes ``OUT/table.md`` (mean ± std over seeds of
+MOTA, IDF1, HOTA, IDSW and the tracker's fps), ``OUT/cells.csv`` (one row per cell) and, with
+matplotlib, ``OUT/bars.png``.
 
 Cells run as Ray tasks (the ``experiments`` extra): on this machine by default, each task
 holding ``--cpus-per-cell`` cores (:func:`cell_threads` sets ``launch.py --threads``), or on a
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import itertools
 import json
 import math
@@ -37,7 +42,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tracker_proc.motio import find_sequences  # noqa: E402
+from tracker_proc.motio import MotFormatError, find_sequences, load_sequence  # noqa: E402
 
 VARIANTS: dict[str, list[str]] = {
     "pretrained": ["--no-learning"],
@@ -73,24 +78,33 @@ class Cell:
     axis_args: tuple[str, ...]
     seed: int
     max_frames: int | None = None
+    seq_name: str = ""  # the name the tracker gives its outputs (seqinfo.ini's); see plan()
 
     @property
     def name(self) -> str:
-        return Path(self.seq).name
+        return self.seq_name or Path(self.seq).name
 
     def folder(self, out: Path) -> Path:
-        parts = [self.name, self.model, self.variant, *([self.axis] if self.axis else [])]
+        # The path's hash keeps two sequence folders of one name (a/S, b/S) in their own cells.
+        tag = hashlib.sha256(self.seq.encode()).hexdigest()[:8]
+        parts = [f"{self.name}-{tag}", self.model, self.variant,
+                 *([self.axis] if self.axis else [])]
         return out.joinpath("cells", *parts, f"seed{self.seed}")
+
+    def arguments(self, cpus: int) -> list[str]:
+        """The cell's ``launch.py`` arguments but ``--out``: what ``DONE`` records, so a cell
+        whose arguments changed (``--max-frames``, ``--axis`` flags, threads) runs again."""
+        args = ["--seq", self.seq, "--model", self.model, "--seed", str(self.seed),
+                "--mode", "deterministic", "--threads", str(cell_threads(cpus, self.variant)),
+                *VARIANTS[self.variant], *self.axis_args]
+        if self.max_frames is not None:
+            args += ["--max-frames", str(self.max_frames)]
+        return args
 
     def command(self, out_dir: Path, cpus: int) -> list[str]:
         """The cell's ``launch.py`` command line, its torch threads fitted to ``cpus`` cores."""
-        cmd = [sys.executable, str(ROOT / "launch.py"), "--seq", self.seq, "--out",
-               str(out_dir), "--model", self.model, "--seed", str(self.seed),
-               "--mode", "deterministic", "--threads", str(cell_threads(cpus, self.variant)),
-               *VARIANTS[self.variant], *self.axis_args]
-        if self.max_frames is not None:
-            cmd += ["--max-frames", str(self.max_frames)]
-        return cmd
+        return [sys.executable, str(ROOT / "launch.py"), "--out", str(out_dir),
+                *self.arguments(cpus)]
 
 
 @dataclass
@@ -110,6 +124,7 @@ def run_cell(cell: Cell, out: Path, cpus: int) -> Outcome:
     folder = cell.folder(out)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "FAILED").unlink(missing_ok=True)
+    (folder / "DONE").unlink(missing_ok=True)  # one made with other arguments: this run replaces it
     t0 = time.monotonic()
     with open(folder / "log.txt", "w") as log:
         rc = subprocess.call(cell.command(folder, cpus), stdout=log, stderr=subprocess.STDOUT,
@@ -119,7 +134,8 @@ def run_cell(cell: Cell, out: Path, cpus: int) -> Outcome:
     if rc == 0 and run_json.is_file():
         report = json.loads(run_json.read_text())
         outcome = Outcome(True, report.get("metrics") or {}, report.get("fps", 0.0), seconds)
-        (folder / "DONE").write_text(json.dumps(asdict(outcome), indent=2) + "\n")
+        marker = {**asdict(outcome), "arguments": cell.arguments(cpus)}
+        (folder / "DONE").write_text(json.dumps(marker, indent=2) + "\n")
         return outcome
     tail = (folder / "log.txt").read_text(errors="replace")[-LOG_TAIL:]
     outcome = Outcome(False, seconds=seconds, error=f"exit status {rc}: {tail}")
@@ -127,18 +143,25 @@ def run_cell(cell: Cell, out: Path, cpus: int) -> Outcome:
     return outcome
 
 
-def done(cell: Cell, out: Path) -> Outcome | None:
+def done(cell: Cell, out: Path, cpus: int) -> Outcome | None:
+    """The cell's finished outcome; None when it has none, or one made with other arguments
+    (a ``--max-frames 120`` trial, other ``--axis`` flags) that must not stand for this run."""
     path = cell.folder(out) / "DONE"
     if not path.is_file():
         return None
-    return Outcome(**json.loads(path.read_text()))
+    marker = json.loads(path.read_text())
+    if marker.pop("arguments", None) != cell.arguments(cpus):
+        return None
+    return Outcome(**marker)
 
 
 def plan(seqs: list[str], models: list[str], variants: list[str],
          axes: list[tuple[str, tuple[str, ...]]], seeds: list[int],
-         max_frames: int | None = None) -> list[Cell]:
-    """Every cell of the grid, in table order."""
-    return [Cell(s, m, v, a, args, seed, max_frames)
+         max_frames: int | None = None, names: dict[str, str] | None = None) -> list[Cell]:
+    """Every cell of the grid, in table order; ``names`` maps a sequence folder to the name the
+    tracker gives its outputs (default: the folder's name)."""
+    names = names or {}
+    return [Cell(s, m, v, a, args, seed, max_frames, names.get(s, ""))
             for s, m, v, (a, args), seed in itertools.product(seqs, models, variants, axes, seeds)]
 
 
@@ -196,12 +219,14 @@ def mean_std(values: list[float]) -> tuple[float, float]:
 def groups(cells: list[Cell], results: dict[Cell, Outcome]) -> list[dict]:
     """One row per (sequence, model, variant, axis): mean and std over its finished seeds."""
     rows = []
-    key = lambda c: (c.name, c.model, c.variant, c.axis)  # noqa: E731
+    key = lambda c: (c.seq, c.model, c.variant, c.axis)  # noqa: E731
     for k, members in itertools.groupby(cells, key=key):
+        members = list(members)
         got = [results[c] for c in members if c in results and results[c].ok]
         if not got:
             continue
-        row = dict(zip(("sequence", "model", "variant", "axis"), k, strict=True))
+        row = dict(zip(("sequence", "model", "variant", "axis"), (members[0].name, *k[1:]),
+                       strict=True))
         row["seeds"] = len(got)
         for m in METRICS:
             row[m] = mean_std([float(o.metrics.get(m, float("nan"))) for o in got])
@@ -301,14 +326,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from tqdm import tqdm
 
-    seqs = [str(s.resolve()) for s in find_sequences(args.seq)]
+    try:  # the tracker names its outputs after seqinfo.ini's name, not the folder's
+        seqs = [str(s.resolve()) for s in find_sequences(args.seq)]
+        names = {s: load_sequence(s).name for s in seqs}
+    except MotFormatError as exc:
+        print(f"[experiments] error: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     cells = plan(seqs, args.models, args.variants, args.axis or [("", ())], args.seeds,
-                 args.max_frames)
-    results = {c: o for c in cells if (o := done(c, out)) is not None}
-    todo = [c for c in cells if c not in results]
+                 args.max_frames, names)
     cpus = max(1, min(args.cpus_per_cell or DEFAULT_CPUS_PER_CELL, os.cpu_count() or 1))
+    results = {c: o for c in cells if (o := done(c, out, cpus)) is not None}
+    todo = [c for c in cells if c not in results]
     print(f"[experiments] {len(cells)} cells: {len(results)} done, {len(todo)} to run"
           + ("" if args.no_ray or not todo else f" on Ray, {cpus} cores each"), file=sys.stderr)
     t0 = time.monotonic()

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from tools.synth import make_sequence
+from tracker_proc.motio import load_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("experiments", ROOT / "benchmarks" /
@@ -21,8 +22,9 @@ sys.modules["experiments"] = E  # dataclasses look their module up
 _spec.loader.exec_module(E)
 
 
-def _fake_launch(tmp_path, fail_once: set[int]):
-    """A run_cell stand-in's launch.py: writes a run.json, or fails for seeds in fail_once."""
+def _fake_launch(tmp_path, fail_once: set[int], metrics: bool = True):
+    """A run_cell stand-in's launch.py: writes a run.json named as the tracker names it
+    (seqinfo.ini's name), or fails for seeds in fail_once; no metrics without ``metrics``."""
     def call(cmd, stdout, **_):
         out = Path(cmd[cmd.index("--out") + 1])
         seed = int(cmd[cmd.index("--seed") + 1])
@@ -30,10 +32,10 @@ def _fake_launch(tmp_path, fail_once: set[int]):
             fail_once.discard(seed)
             stdout.write("boom\n")
             return 3
-        name = Path(cmd[cmd.index("--seq") + 1]).name
+        name = load_sequence(cmd[cmd.index("--seq") + 1]).name
         (out / f"{name}.run.json").write_text(json.dumps(
             {"fps": 10.0 + seed, "metrics": {"MOTA": 50.0 + seed, "IDF1": 40.0, "HOTA": 30.0,
-                                             "IDSW": 7 + seed}}))
+                                             "IDSW": 7 + seed} if metrics else {}}))
         return 0
     return call
 
@@ -50,7 +52,9 @@ def test_failed_cell_is_reported_and_only_it_reruns(tmp_path, monkeypatch, capsy
     assert E.main(argv) == 1  # one cell failed
     err = capsys.readouterr().err
     assert "FAILED" in err and "seed1" in err and len(calls) == 3
-    cell_dir = tmp_path / "grid" / "cells" / "SYNTH-01" / "alexnet3" / "delta"
+    cell_dir = E.plan([str(seq.resolve())], ["alexnet3"], ["delta"], [("", ())],
+                      [0])[0].folder(tmp_path / "grid").parent
+    assert cell_dir.parts[-3].startswith("SYNTH-01-")
     assert (cell_dir / "seed1" / "FAILED").is_file() and (cell_dir / "seed0" / "DONE").is_file()
     assert "--mode" in calls[0] and calls[0][calls[0].index("--mode") + 1] == "deterministic"
     calls.clear()
@@ -63,6 +67,48 @@ def test_failed_cell_is_reported_and_only_it_reruns(tmp_path, monkeypatch, capsy
     with open(tmp_path / "grid" / "cells.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["seed"] for r in rows] == ["0", "1", "2"] and all(r["ok"] == "1" for r in rows)
+
+
+def _counting_launch(monkeypatch, tmp_path, **kw):
+    calls = []
+    fake = _fake_launch(tmp_path, set(), **kw)
+    monkeypatch.setattr(E.subprocess, "call", lambda cmd, **k: calls.append(cmd) or
+                        fake(cmd, **k))
+    return calls
+
+
+def test_a_done_cell_runs_again_when_its_arguments_change(tmp_path, monkeypatch):
+    seq = make_sequence(tmp_path / "data", num_frames=3)
+    calls = _counting_launch(monkeypatch, tmp_path)
+    base = ["--seq", str(seq), "--out", str(tmp_path / "grid"), "--variants", "pretrained",
+            "--seeds", "0", "--no-ray"]
+    assert E.main([*base, "--max-frames", "2"]) == 0 and len(calls) == 1
+    # The full run is not the 2-frame trial: it runs, and then counts as done.
+    assert E.main(base) == 0 and len(calls) == 2 and "--max-frames" not in calls[-1]
+    assert E.main(base) == 0 and len(calls) == 2
+    # Other flags under the same axis name are another run too.
+    assert E.main([*base, "--axis", "t=--tracker paper"]) == 0 and len(calls) == 3
+    assert E.main([*base, "--axis", "t=--tracker hybrid"]) == 0 and len(calls) == 4
+    assert calls[-1][-2:] == ["--tracker", "hybrid"]
+    assert E.main([*base, "--axis", "t=--tracker hybrid"]) == 0 and len(calls) == 4
+
+
+def test_cells_use_the_trackers_name_and_one_folder_per_sequence_path(tmp_path, monkeypatch):
+    # A folder named otherwise than its seqinfo.ini: the tracker writes SYNTH-01.run.json.
+    seq = make_sequence(tmp_path / "data", num_frames=3)
+    renamed = seq.rename(tmp_path / "data" / "seqA")
+    twins = [make_sequence(tmp_path / d, num_frames=3, seed=i) for i, d in enumerate("ab")]
+    calls = _counting_launch(monkeypatch, tmp_path)
+    argv = ["--seq", str(renamed), *map(str, twins), "--out", str(tmp_path / "grid"),
+            "--variants", "pretrained", "--seeds", "0", "--no-ray"]
+    assert E.main(argv) == 0 and len(calls) == 3
+    folders = {Path(c[c.index("--out") + 1]) for c in calls}
+    assert len(folders) == 3 and all((f / "DONE").is_file() for f in folders)
+    assert E.main(argv) == 0 and len(calls) == 3  # all done: nothing reruns
+    with open(tmp_path / "grid" / "cells.csv") as fh:
+        assert [r["sequence"] for r in csv.DictReader(fh)] == ["SYNTH-01"] * 3
+    table = (tmp_path / "grid" / "table.md").read_text()
+    assert table.count("| SYNTH-01 | alexnet3 | pretrained |") == 3  # one row per sequence
 
 
 def test_axis_flags_reach_launch(tmp_path):
