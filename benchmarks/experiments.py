@@ -264,13 +264,19 @@ def write_csv(path: Path, cells: list[Cell], results: dict[Cell, Outcome]) -> No
                         round(o.seconds, 1)])
 
 
-def bar_plot(path: Path, rows: list[dict]) -> bool:
-    """MOTA, IDF1 and HOTA per row with ±std error bars; False when matplotlib is missing."""
+def bar_plot(path: Path, rows: list[dict]) -> str | None:
+    """MOTA, IDF1 and HOTA per row with ±std error bars; None when written, else why not
+    (matplotlib missing, or no finite value: every cell failed, or no sequence has ground
+    truth)."""
+    tops = [r[m][0] + r[m][1] for r in rows for m in ("MOTA", "IDF1", "HOTA")]
+    tops = [t for t in tops if math.isfinite(t)]
+    if not tops:
+        return "no finished cell has MOTA, IDF1 or HOTA (failed, or no gt)"
     try:
         from tracker_proc.plots import PlotsUnavailable, pyplot
         plt = pyplot()
     except PlotsUnavailable:
-        return False
+        return "matplotlib missing"
     import numpy as np
 
     labels = ["\n".join(filter(None, (r["sequence"], r["model"], r["variant"], r["axis"])))
@@ -282,12 +288,12 @@ def bar_plot(path: Path, rows: list[dict]) -> bool:
                yerr=[r[m][1] for r in rows], capsize=3, label=m)
     ax.set_xticks(x, labels, fontsize=8)
     ax.set_ylabel("%")
-    ax.set_ylim(0, 1.2 * max(r[m][0] + r[m][1] for r in rows for m in ("MOTA", "IDF1", "HOTA")))
+    ax.set_ylim(0, 1.2 * max(tops) if max(tops) > 0 else 1.0)
     ax.legend(loc="upper center", ncol=3)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
-    return True
+    return None
 
 
 # ------------------------------------------------------------------ command line
@@ -365,11 +371,11 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(rows)
     (out / "table.md").write_text(table)
     write_csv(out / "cells.csv", cells, results)
-    plotted = bar_plot(out / "bars.png", rows)
+    no_plot = bar_plot(out / "bars.png", rows)
     print(table, end="")
     print(f"[experiments] {len(todo)} cells run in {time.monotonic() - t0:.0f} s; "
           f"{out / 'table.md'}, {out / 'cells.csv'}"
-          + (f", {out / 'bars.png'}" if plotted else " (no bars.png: matplotlib missing)"),
+          + (f" (no bars.png: {no_plot})" if no_plot else f", {out / 'bars.png'}"),
           file=sys.stderr)
     return 1 if failed else 0
 

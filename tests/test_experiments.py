@@ -111,6 +111,33 @@ def test_cells_use_the_trackers_name_and_one_folder_per_sequence_path(tmp_path, 
     assert table.count("| SYNTH-01 | alexnet3 | pretrained |") == 3  # one row per sequence
 
 
+def test_grid_ends_with_its_summary_when_there_is_nothing_to_plot(tmp_path, monkeypatch,
+                                                                  capsys):
+    seq = make_sequence(tmp_path / "data", num_frames=3)
+    argv = ["--seq", str(seq), "--variants", "pretrained", "--seeds", "0", "1", "--no-ray"]
+    # Every cell failed: no rows at all.
+    monkeypatch.setattr(E.subprocess, "call", _fake_launch(tmp_path, {0, 1}))
+    assert E.main([*argv, "--out", str(tmp_path / "failed")]) == 1
+    assert "no bars.png: no finished cell" in capsys.readouterr().err
+    # Finished cells without ground truth: metrics {} -> NaN means.
+    monkeypatch.setattr(E.subprocess, "call", _fake_launch(tmp_path, set(), metrics=False))
+    assert E.main([*argv, "--out", str(tmp_path / "nogt")]) == 0
+    assert "no bars.png: no finished cell" in capsys.readouterr().err
+    assert "| nan ± nan |" in (tmp_path / "nogt" / "table.md").read_text()
+    assert not (tmp_path / "nogt" / "bars.png").exists()
+
+
+def test_bars_skip_the_rows_without_metrics(tmp_path):
+    pytest.importorskip("matplotlib")
+    nan = float("nan")
+    rows = [{"sequence": "A", "model": "m", "variant": "v", "axis": "",
+             **{k: (50.0, 1.0) for k in ("MOTA", "IDF1", "HOTA")}},
+            {"sequence": "B", "model": "m", "variant": "v", "axis": "",
+             **{k: (nan, nan) for k in ("MOTA", "IDF1", "HOTA")}}]
+    assert E.bar_plot(tmp_path / "bars.png", rows) is None
+    assert (tmp_path / "bars.png").stat().st_size > 0
+
+
 def test_axis_flags_reach_launch(tmp_path):
     cells = E.plan(["/x/S"], ["alexnet3"], ["pretrained"],
                    [E.parse_axis("paper=--tracker paper"), E.parse_axis("hybrid=--tracker hybrid")],
