@@ -10,11 +10,18 @@ it doubles as a check that the protocol document is enough to write a client. It
   detections, so it always uses the newest weights without running a CNN itself,
 * associates detections with tracks by ``0.5 * (1 - IoU) + 0.5 * cosine distance`` solved
   with a small Hungarian algorithm, gated, with one-miss tolerance,
-* writes MOT results and prints one JSON summary line.
+* writes MOT results and prints one JSON summary line; a run that fails midway (an unreadable
+  frame, a silent learner) writes what it tracked beside ``--out`` as ``STEM.partial.txt``
+  (``results.txt``: ``results.partial.txt``) and says so.
 
 Usage::
 
     python examples/external_tracker.py --seq DIR --endpoint EP --out FILE [--max-frames N]
+        [--curve-server-key FILE --curve-client-secret FILE]
+
+A learner on another machine speaks only ZeroMQ CURVE (PROTOCOL.md, "Security"): give its public
+key and this client's secret key, ZeroMQ certificate files as ``python -m learner_proc keygen``
+writes them, the client's public key being in the learner's allow-list.
 
 Exit status: 0 done, 2 bad input, 3 the learner refused something, went silent or broke the
 protocol.
@@ -27,6 +34,7 @@ import configparser
 import contextlib
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -37,6 +45,7 @@ import cv2
 import msgpack
 import numpy as np
 import zmq
+import zmq.auth
 
 PROTOCOL_VERSION = 1
 # Patch side and normalisation each model takes (PROTOCOL.md, "Handshake"); hello must match.
@@ -90,10 +99,14 @@ class Learner:
     acks, descriptors and errors may arrive in any interleaving.
     """
 
-    def __init__(self, endpoint: str, stream: str, timeout: float) -> None:
+    def __init__(self, endpoint: str, stream: str, timeout: float,
+                 curve: tuple[bytes, bytes, bytes] | None = None) -> None:
         self.endpoint, self.stream, self.timeout = endpoint, stream, timeout
         self.ctx = zmq.Context()
         self.sock = self.ctx.socket(zmq.DEALER)
+        if curve is not None:  # before connect: the handshake is made when connecting
+            (self.sock.curve_serverkey, self.sock.curve_publickey,
+             self.sock.curve_secretkey) = curve
         self.sock.connect(endpoint)
         self.welcome: dict | None = None
         self.acks: dict[tuple[str, int], int] = {}
@@ -234,6 +247,20 @@ class Learner:
         self.ctx.term()
 
 
+def curve_keys(server_key: str, client_secret: str) -> tuple[bytes, bytes, bytes]:
+    """``(server public, client public, client secret)`` from ZeroMQ certificate files."""
+    keys = []
+    for path, secret in ((server_key, False), (client_secret, True)):
+        try:
+            public, secret_key = zmq.auth.load_certificate(path)
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{path}: not a ZeroMQ certificate ({exc})") from None
+        if len(public or b"") != 40 or (secret and len(secret_key or b"") != 40):
+            raise ValueError(f"{path}: holds no CURVE {'secret' if secret else 'public'} key")
+        keys += [public, secret_key] if secret else [public]
+    return keys[0], keys[1], keys[2]
+
+
 # ------------------------------------------------------------------------------- sequence
 
 
@@ -258,6 +285,10 @@ def read_sequence(root: Path) -> tuple[str, list[tuple[int, Path]], dict[int, np
         images = [(f, img_root / f"{f:06d}{im_ext}") for f in range(1, length + 1)]
     else:
         found = sorted(p for p in img_root.glob("*") if p.suffix.lower() in IMAGE_EXTS)
+        for p in found:
+            if not p.stem.isdigit():
+                raise ValueError(f"{p}: an image name must be its frame number (000001"
+                                 f"{p.suffix}), or seqinfo.ini must give seqLength and imExt")
         images = [(int(p.stem), p) for p in found]
     if not images:
         raise ValueError(f"{img_root}: no images")
@@ -268,9 +299,15 @@ def read_sequence(root: Path) -> tuple[str, list[tuple[int, Path]], dict[int, np
             continue
         try:
             values = [float(c) for c in cols]
-            dets.setdefault(int(values[0]), []).append(values[2:6])
-        except (ValueError, IndexError):
+        except ValueError:
             raise ValueError(f"{det_path}:{lineno}: not a detection line: {line[:60]!r}") from None
+        if len(values) < 6:
+            raise ValueError(f"{det_path}:{lineno}: {len(values)} columns, a detection needs 6 "
+                             f"(frame, id, x, y, w, h): {line[:60]!r}")
+        if not all(math.isfinite(v) for v in values[:6]) or values[0] != int(values[0]):
+            raise ValueError(f"{det_path}:{lineno}: the frame must be a whole number and the box "
+                             f"finite: {line[:60]!r}")
+        dets.setdefault(int(values[0]), []).append(values[2:6])
     return name, images, {f: np.asarray(b, dtype=np.float64) for f, b in dets.items()}
 
 
@@ -435,19 +472,36 @@ def describe_frame(learner: Learner, tracker: Tracker, patches: np.ndarray,
 # ------------------------------------------------------------------------------------ main
 
 
+def write_results(path: Path, rows: list[tuple]) -> None:
+    """MOT rows, written whole or not at all (a temporary file renamed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        for f, i, x, y, w, h in rows:
+            fh.write(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n")
+    os.replace(tmp, path)
+
+
 def run(args: argparse.Namespace) -> dict:
     name, images, dets = read_sequence(Path(args.seq))
     if args.max_frames is not None:
         images = images[:args.max_frames]
-    learner = Learner(args.endpoint, args.stream, args.timeout)
+    curve = None
+    if args.curve_server_key or args.curve_client_secret:
+        if not (args.curve_server_key and args.curve_client_secret):
+            raise ValueError("--curve-server-key and --curve-client-secret go together")
+        curve = curve_keys(args.curve_server_key, args.curve_client_secret)
+    learner = Learner(args.endpoint, args.stream, args.timeout, curve)
+    tracker = Tracker(args.max_cost)
+    out = Path(args.out)
     said_hello = clean = False
+    last = 0  # the last frame tracked
     start = time.perf_counter()
     try:
         welcome = learner.hello(args.model, learn=not args.no_learning)
         said_hello = True
         side = welcome["patch_size"]
         learner.seq_start(name)
-        tracker = Tracker(args.max_cost)
         n_dets = 0
         for frame, path in images:
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -464,18 +518,21 @@ def run(args: argparse.Namespace) -> dict:
             else:
                 version, desc = learner.latest_version, np.zeros((0, 0), np.float32)
             tracker.update(frame, boxes, patches, desc, version)
+            last = frame
         done = learner.seq_end(name, len(images))
         clean = True
+    except BaseException:  # keep what was tracked; the error itself is reported by main
+        if last:
+            partial = out.with_name(f"{out.stem}.partial.txt")
+            with contextlib.suppress(OSError):
+                write_results(partial, tracker.results(args.min_length))
+                print(f"external_tracker: {name}: stopped after frame {last}; what was tracked "
+                      f"is in {partial}", file=sys.stderr)
+        raise
     finally:
         learner.close(said_hello, clean)
     rows = tracker.results(args.min_length)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "w") as fh:
-        for f, i, x, y, w, h in rows:
-            fh.write(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n")
-    os.replace(tmp, out)
+    write_results(out, rows)
     return {
         "sequence": name, "frames": len(images), "detections": n_dets,
         "tracks": len({r[1] for r in rows}), "rows": len(rows),
@@ -501,6 +558,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-cost", type=float, default=0.5, help="association gate")
     p.add_argument("--min-length", type=int, default=3, help="shorter tracks are not written")
     p.add_argument("--no-learning", action="store_true", help="hello with learn=false")
+    p.add_argument("--curve-server-key", metavar="FILE",
+                   help="the learner's CURVE public key (server.key); with --curve-client-secret")
+    p.add_argument("--curve-client-secret", metavar="FILE",
+                   help="this client's CURVE key pair (NAME.key_secret)")
     args = p.parse_args(argv)
     try:
         summary = run(args)

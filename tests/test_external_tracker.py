@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -152,3 +153,132 @@ def test_external_tracker_against_a_real_learner(tmp_path):
     assert len(summary["model_versions"]) > 1
     assert len(summary["weight_digests"]) > 1
     assert summary["latest_weights_version"] == max(summary["model_versions"])
+
+
+@pytest.mark.parametrize("row, says", [
+    ("2,-1,10,20,30", "5 columns, a detection needs 6"),
+    ("2,-1,10,nan,30,40,0.9", "the frame must be a whole number and the box finite"),
+    ("2.5,-1,10,20,30,40,0.9", "the frame must be a whole number"),
+])
+def test_example_names_the_det_line_at_fault(tmp_path, row, says):
+    ext = _load_example()
+    seq = make_sequence(tmp_path, num_frames=2, num_objects=1)
+    det = seq / "det" / "det.txt"
+    n = len(det.read_text().splitlines())
+    det.write_text(det.read_text() + row + "\n")
+    with pytest.raises(ValueError, match=rf"det\.txt:{n + 1}: .*{says}"):
+        ext.read_sequence(seq)
+
+
+def test_example_names_an_image_that_is_not_a_frame_number(tmp_path):
+    ext = _load_example()
+    seq = make_sequence(tmp_path, num_frames=2, num_objects=1)
+    (seq / "seqinfo.ini").unlink()  # the frames now come from the image names
+    (seq / "img1" / "000001.jpg").rename(seq / "img1" / "first.jpg")
+    with pytest.raises(ValueError, match=r"img1/first\.jpg: an image name must be its frame"):
+        ext.read_sequence(seq)
+
+
+class _Learner:
+    """The example's Learner, in memory: describes every patch by its mean colour; goes silent
+    (LearnerError, as after a timeout) on frame ``fail_at``."""
+
+    fail_at = 3
+
+    def __init__(self, *_args) -> None:
+        self.latest_version, self.versions, self.digests = 0, {0}, set()
+        self.weights, self.weights_received = None, 0
+
+    def hello(self, model, learn):
+        return {"patch_size": 16}
+
+    def seq_start(self, seq):
+        pass
+
+    def frame(self, seq, frame, boxes, patches):
+        if frame == self.fail_at:
+            raise _Learner.Error(f"no ack of frame {frame} from the learner within 1 s")
+        return 0
+
+    def describe(self, patches):
+        d = patches.reshape(len(patches), -1, 3).mean(axis=1) + 1.0
+        return 0, (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+    def seq_end(self, seq, frames):
+        return {"batches": 0, "triplets": 0}
+
+    def close(self, said_hello, clean):
+        pass
+
+
+def test_example_keeps_what_it_tracked_when_the_run_fails(tmp_path, monkeypatch, capsys):
+    ext = _load_example()
+    _Learner.Error = ext.LearnerError
+    monkeypatch.setattr(ext, "Learner", _Learner)
+    seq = make_sequence(tmp_path / "data", num_frames=5, num_objects=2, det_miss_rate=0.0)
+    out = tmp_path / "res" / "results.txt"
+    argv = ["--seq", str(seq), "--endpoint", "tcp://127.0.0.1:1", "--out", str(out),
+            "--min-length", "1"]
+    assert ext.main(argv) == 3
+    err = capsys.readouterr().err
+    partial = tmp_path / "res" / "results.partial.txt"
+    assert "stopped after frame 2" in err and str(partial) in err and not out.exists()
+    frames = {int(line.split(",")[0]) for line in partial.read_text().splitlines()}
+    assert frames == {1, 2}
+    # A run that ends writes the whole results (and no partial file of its own).
+    monkeypatch.setattr(_Learner, "fail_at", 0)
+    partial.unlink()
+    assert ext.main(argv) == 0 and not partial.exists()
+    assert {int(line.split(",")[0]) for line in out.read_text().splitlines()} == set(range(1, 6))
+
+
+def test_example_speaks_curve_with_key_files(tmp_path):
+    import zmq
+    import zmq.auth
+    from zmq.auth.thread import ThreadAuthenticator
+
+    if not zmq.has("curve"):
+        pytest.skip("libzmq without CURVE")
+    ext = _load_example()
+    server_pub, server_secret = zmq.auth.load_certificate(
+        zmq.auth.create_certificates(tmp_path, "server")[1])
+    allowed = tmp_path / "allowed"
+    allowed.mkdir()
+    client_public_file, client_secret_file = zmq.auth.create_certificates(tmp_path, "client")
+    Path(client_public_file).rename(allowed / "client.key")
+    ctx = zmq.Context()
+    auth = ThreadAuthenticator(ctx)
+    auth.start()
+    try:
+        auth.configure_curve(domain="*", location=str(allowed))
+        router = ctx.socket(zmq.ROUTER)
+        router.curve_server, router.curve_secretkey = True, server_secret
+        router.curve_publickey = server_pub
+        port = router.bind_to_random_port("tcp://127.0.0.1")
+        endpoint = f"tcp://127.0.0.1:{port}"
+        keys = ext.curve_keys(str(tmp_path / "server.key"), client_secret_file)
+        # Without keys the learner hears nothing; with them hello arrives and is answered.
+        plain = ext.Learner(endpoint, "plain", 0.5)
+        with pytest.raises(ext.LearnerError, match="no welcome"):
+            plain.hello("alexnet3", learn=False)
+        plain.close(False, False)
+        assert not router.poll(100)
+        client = ext.Learner(endpoint, "sealed", 5.0, keys)
+        client.send({"type": "hello", "stream": "sealed"})
+        assert router.poll(5000)
+        ident, header = router.recv_multipart()
+        assert msgpack.unpackb(header)["stream"] == "sealed"
+        router.send_multipart([ident, msgpack.packb(
+            {"v": 1, "type": "error", "code": "bad_call", "about": "hello", "message": "test"})])
+        with pytest.raises(ext.LearnerError, match=r"refused hello \(bad_call\): test"):
+            client.wait(lambda: False, "anything")
+        client.close(False, False)
+    finally:
+        auth.stop()
+        ctx.destroy(linger=0)  # closes the router too, whatever failed
+    # A key file without the key asked for is named.
+    with pytest.raises(ValueError, match=r"client\.key: holds no CURVE secret key"):
+        ext.curve_keys(str(tmp_path / "server.key"), str(allowed / "client.key"))
+    (tmp_path / "junk.key").write_text("not a certificate\n")
+    with pytest.raises(ValueError, match=r"junk\.key: (holds no CURVE public key|not a ZeroMQ)"):
+        ext.curve_keys(str(tmp_path / "junk.key"), client_secret_file)
