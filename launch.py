@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         tracker_cmd += ["--max-frames", str(args.max_frames)]
     shutdown = _Shutdown(live=args.camera is not None)
     if args.no_learning:
-        return shutdown.status(shutdown.spawn(tracker_cmd, env).wait())
+        return shutdown.status(shutdown.spawn(tracker_cmd, env, tracker=True).wait())
 
     with tempfile.TemporaryDirectory(prefix="delta-") as tmp:
         shutdown.folder = tmp
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         tracker_cmd += ["--endpoint", endpoint]
         if args.learner_restarts:
             tracker_cmd += ["--reconnect-wait", str(reconnect_wait(args))]
-        tracker = shutdown.spawn(tracker_cmd, env)
+        tracker = shutdown.spawn(tracker_cmd, env, tracker=True)
         try:
             rc = _supervise(tracker, learner)
         finally:
@@ -203,21 +203,26 @@ class _Shutdown:
     launch.py waits for them as usual; a second one kills them, removes the socket folder and
     exits at once. A camera run (``live``) has no end of its own: the first signal sends the
     tracker SIGINT, which ends the stream there and writes the results as at any end, and the
-    learner exits after the tracker's bye. Every child must come from :meth:`spawn`."""
+    learner exits after the tracker's bye. Every child must come from :meth:`spawn`, the
+    tracker with ``tracker=True``: restarted learners are spawned after it, so the order of
+    :attr:`children` does not tell which one it is."""
 
     def __init__(self, live: bool = False) -> None:
         self.live = live
         self.children: list[subprocess.Popen] = []
+        self.tracker: subprocess.Popen | None = None
         self.signum = 0
         self.folder: str | None = None  # the private socket folder, removed on a hard stop
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
 
-    def spawn(self, cmd: list[str], env: dict) -> subprocess.Popen:
+    def spawn(self, cmd: list[str], env: dict, *, tracker: bool = False) -> subprocess.Popen:
         if self.signum:  # stopped before this child started
             sys.exit(self.status(0))
         proc = subprocess.Popen(cmd, env=env, start_new_session=True)
         self.children.append(proc)
+        if tracker:
+            self.tracker = proc
         return proc
 
     def status(self, rc: int) -> int:
@@ -236,16 +241,18 @@ class _Shutdown:
             print(f"[launch] {name} again: stopped at once", file=sys.stderr, flush=True)
             os._exit(128 + signum)
         self.signum = signum
-        if self.live:
+        tracker = self.tracker
+        if self.live and tracker is not None:
             print(f"[launch] {name}: ending the camera run (again to stop at once)",
                   file=sys.stderr, flush=True)
-            tracker = self.children[-1]  # started last
             if tracker.poll() is None:
                 tracker.send_signal(signal.SIGINT)
             return
         print(f"[launch] {name}: stopping; the sequence in progress goes to SEQ.partial.txt "
               "(again to stop at once)", file=sys.stderr, flush=True)
-        for proc in reversed(self.children):  # the tracker first: it was started last
+        # The tracker first (it writes SEQ.partial.txt and says bye), then every learner; a
+        # signal before the tracker started (a camera run too) stops the learner.
+        for proc in sorted(self.children, key=lambda p: p is not tracker):
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
 

@@ -90,3 +90,66 @@ def test_a_second_ctrl_c_stops_at_once(seq_dir, tmp_path):
     time.sleep(0.5)  # the killed children, reparented, are reaped
     assert not [k for k in kids if alive(k)]
     assert not list(tmp.glob("delta-*")) and not list(tmp.rglob("*.sock"))
+
+
+# ------------------------------------------------------------ unit level: which child is told
+
+
+class FakeChild:
+    """Stands in for a child :class:`subprocess.Popen`: records the signals it is sent."""
+
+    def __init__(self, cmd: list[str], **_: object) -> None:
+        self.name, self.signals = cmd[0], []
+
+    def poll(self) -> int | None:
+        return None
+
+    def send_signal(self, sig: int) -> None:
+        self.signals.append(sig)
+
+
+@pytest.fixture
+def shutdown_of(monkeypatch):
+    """A ``launch._Shutdown`` whose children are :class:`FakeChild`; the test process's own
+    signal handlers are put back afterwards."""
+    import launch
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    monkeypatch.setattr(launch.subprocess, "Popen", FakeChild)
+    yield launch._Shutdown
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+def spawn_with_a_restart(shutdown) -> dict[str, FakeChild]:
+    """As launch.py spawns them when a learner was restarted: learner, tracker, learner."""
+    first = shutdown.spawn(["learner-1"], {})
+    tracker = shutdown.spawn(["tracker"], {}, tracker=True)
+    second = shutdown.spawn(["learner-2"], {})
+    return {"learner-1": first, "tracker": tracker, "learner-2": second}
+
+
+def test_ctrl_c_of_a_camera_run_ends_the_tracker_after_a_learner_restart(shutdown_of):
+    shutdown = shutdown_of(live=True)
+    kids = spawn_with_a_restart(shutdown)
+    shutdown._on_signal(signal.SIGINT, None)
+    assert kids["tracker"].signals == [signal.SIGINT]
+    assert kids["learner-1"].signals == kids["learner-2"].signals == []  # bye ends the learner
+
+
+def test_a_signal_stops_the_tracker_first_after_a_learner_restart(shutdown_of):
+    shutdown = shutdown_of(live=False)
+    kids = spawn_with_a_restart(shutdown)
+    told: list[str] = []
+    for name, child in kids.items():
+        child.send_signal = lambda sig, name=name: told.append((name, sig))
+    shutdown._on_signal(signal.SIGTERM, None)
+    assert told[0] == ("tracker", signal.SIGTERM)
+    assert sorted(told[1:]) == [("learner-1", signal.SIGTERM), ("learner-2", signal.SIGTERM)]
+
+
+def test_a_camera_run_stopped_before_its_tracker_started_stops_the_learner(shutdown_of):
+    shutdown = shutdown_of(live=True)
+    learner = shutdown.spawn(["learner-1"], {})
+    shutdown._on_signal(signal.SIGINT, None)
+    assert learner.signals == [signal.SIGTERM]
