@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             [*learner_cmd, *run_only], env, restarts=args.learner_restarts,
             backoff=args.restart_backoff, again=["--resume"],
             first_only=["--fault-at-frame", args.learner_fault] if args.learner_fault else [],
-            spawn=shutdown.spawn)
+            spawn=shutdown.spawn, stopping=lambda: bool(shutdown.signum))
         tracker_cmd += ["--endpoint", endpoint]
         if args.learner_restarts:
             tracker_cmd += ["--reconnect-wait", str(reconnect_wait(args))]

@@ -12,7 +12,7 @@ from test_integration import launch
 
 from shared.digest import state_digest
 from shared.weights import load_pretrained
-from tools.supervisor import backoff_delay
+from tools.supervisor import LearnerSupervisor, backoff_delay
 from tools.synth import make_sequence
 
 # Enough frames after the restart for the resumed learner's fresh buffers (L = 19) to fill and
@@ -109,3 +109,37 @@ def test_saved_weights_are_the_sequence_end_state_and_load(runs):
 
 def test_backoff_doubles():
     assert [backoff_delay(i, 1.0) for i in range(4)] == [1.0, 2.0, 4.0, 8.0]
+
+
+class DeadLearner:
+    """A learner process that has exited with ``code``."""
+
+    def __init__(self, code: int) -> None:
+        self.code = code
+
+    def poll(self) -> int:
+        return self.code
+
+
+@pytest.mark.parametrize("signalled", ["before the death", "while the restart is due"])
+def test_no_restart_once_the_run_is_being_stopped(signalled):
+    spawned, logs, stopping = [], [], [False]
+
+    def spawn(cmd, env):
+        spawned.append(cmd)
+        return DeadLearner(-15)  # killed by launch.py's SIGTERM before its handler was set
+
+    sup = LearnerSupervisor(["learner"], {}, restarts=3, backoff=0.0, spawn=spawn,
+                            stopping=lambda: stopping[0], log=logs.append)
+    if signalled == "while the restart is due":
+        sup.poll()  # the death noticed, a restart due at once
+        assert "restarting it in 0 s" in logs[-1]
+    stopping[0] = True
+    for _ in range(3):
+        sup.poll()
+    assert spawned == [["learner"]] and sup.restarted == 0
+    assert not [line for line in logs if line.startswith("restarting the learner")]
+    stopping[0] = False  # without the stop, the same learner is restarted
+    sup.poll()
+    sup.poll()
+    assert spawned[-1] == ["learner"] and sup.restarted == 1

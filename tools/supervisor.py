@@ -5,7 +5,8 @@ endpoint, at most ``restarts`` times, the ``i``-th restart (from 0) after ``back
 seconds, so that a learner that keeps failing (a broken GPU, a full disk) is not hammered.
 Each restart resumes from the newest valid checkpoint (``--resume``); the tracker reconnects
 (:mod:`tracker_proc.link`). Exit status 0 (it finished) and 2 (bad input, which a restart would
-meet again) are not restarted.
+meet again) are not restarted, and nothing is restarted once the run is being stopped (a learner
+that a Ctrl-C killed before its signal handler was installed exits -15, not a crash).
 """
 
 from __future__ import annotations
@@ -40,17 +41,21 @@ class LearnerSupervisor:
     again : arguments for every restart (``--resume``)
     spawn : starts a process from ``(cmd, env)`` (default: :class:`subprocess.Popen`);
         launch.py's puts each child in a session of its own and stops it on Ctrl-C
+    stopping : true once the run is being stopped (launch.py: after the first Ctrl-C or
+        SIGTERM); from then on a death is not noticed and a pending restart never starts
     """
 
     def __init__(self, cmd: list[str], env: dict, *, restarts: int = 3, backoff: float = 1.0,
                  first_only: list[str] | None = None, again: list[str] | None = None,
                  spawn: Callable[[list[str], dict], subprocess.Popen] | None = None,
+                 stopping: Callable[[], bool] = lambda: False,
                  log: Callable[[str], None] = _log) -> None:
         self.cmd, self.env = cmd, env
         self.spawn = spawn or (lambda c, e: subprocess.Popen(c, env=e))
         self.restarts, self.backoff = restarts, backoff
         self.again = again or []
         self.log = log
+        self.stopping = stopping
         self.restarted = 0
         self._due: float | None = None  # when the pending restart starts
         self._done = False  # exited for good: told, nothing more to do
@@ -58,7 +63,7 @@ class LearnerSupervisor:
 
     def poll(self) -> None:
         """Call now and then while the tracker runs: notices a death, restarts when due."""
-        if self._done:
+        if self._done or self.stopping():
             return
         if self._due is not None:
             if time.monotonic() >= self._due:
