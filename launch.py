@@ -66,8 +66,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "temporary folder, deleted at the end); the first learner starts fresh "
                         "and clears DIR's ckpt-* files, restarts resume from them")
     p.add_argument("--checkpoint-every", type=int, default=10, metavar="K",
-                   help="a checkpoint every K optimisation steps, and one on exit "
-                        "(default: 10)")
+                   help="a checkpoint every K optimisation steps, one at each reset of the "
+                        "model (a sequence's start) and one on exit (default: 10)")
     p.add_argument("--save-weights", metavar="DIR",
                    help="write each sequence's refined weights to DIR/<seq>.weights.npz at its "
                         "end, with a digest sidecar <seq>.weights.json (use with --weights)")

@@ -42,7 +42,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "without --resume, a start clears the ckpt-* files already there")
     p.add_argument("--checkpoint-every", type=int, default=DEFAULT_EVERY, metavar="K",
                    help=f"with --checkpoint-dir: a checkpoint every K optimisation steps "
-                        f"(0: only on exit), and one on exit, SIGTERM included "
+                        f"(0: no periodic ones), one at each reset of the model (seq_start "
+                        f"with reset) and one on exit, SIGTERM included "
                         f"(default: {DEFAULT_EVERY})")
     p.add_argument("--resume", action="store_true",
                    help="start from the newest valid checkpoint in --checkpoint-dir (refused "

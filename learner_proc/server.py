@@ -78,7 +78,8 @@ class LearnerServer:
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
     once : exit after the last stream says bye (how ``launch.py`` runs it)
     stream_timeout : seconds of silence after which a stream is dropped
-    checkpointer : writes checkpoints as steps are taken (:mod:`learner_proc.checkpoint`)
+    checkpointer : writes checkpoints as steps are taken and at each reset
+        (:mod:`learner_proc.checkpoint`)
     save_weights : a folder: at each ``seq_end`` the weights go to ``<seq>.weights.npz`` with
         a digest sidecar (:func:`shared.weights.save_weights`), usable with ``--weights``
     trace : called with ``(stream, seq, frame, StepReport)`` after each observed frame (what
@@ -342,6 +343,8 @@ class LearnerServer:
             self.log(f"{s.hello.stream}/{msg.seq}: reset ignored, streams {busy} are mid-sequence")
         elif msg.reset:
             self.learner.reset()
+            if self.checkpointer:  # else a crash before the next one resumes the old training
+                self.checkpointer.save(self.learner, "reset")
             self.publish(s.hello.stream, msg.seq, 0)
         s.loss_mark, s.skip_mark = len(self.learner.losses), self.learner.skipped
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=0,
@@ -368,7 +371,10 @@ class LearnerServer:
             if self.trace:
                 self.trace(s.hello.stream, msg.seq, msg.frame, report)
             if report.trained:
-                if self.checkpointer:  # before the ack: acked versions are on disk by then
+                # Before the ack: a due checkpoint holds the version it names. Only every K-th
+                # step is written, so a restart may resume up to K - 1 steps before the last
+                # acked version (the tracker tells the weights by digest, PROTOCOL.md §6).
+                if self.checkpointer:
                     self.checkpointer.after_steps(self.learner)
                 self.publish(s.hello.stream, msg.seq, msg.frame)
         self._note_high_water(s, msg.frame)

@@ -253,3 +253,34 @@ def test_saved_weights_load_with_their_digest_checked(pretrained, tmp_path):
         load_pretrained("alexnet3", path, log=print)
     sidecar_path(path).unlink()  # without a sidecar: the names and shapes are still checked
     assert state_digest(load_pretrained("alexnet3", path, log=print)) == state_digest(state)
+
+
+# ------------------------------------------------------------------ served: seq_start reset
+
+
+def test_a_reset_is_checkpointed_before_its_ack(tmp_path):
+    from test_server_replies import Server, empty_frame
+
+    from shared import protocol as P
+
+    srv = Server(CONFIG, checkpointer=C.Checkpointer(tmp_path, every=1, log=print))
+    try:
+        lr = srv.learner
+        pretrained = state_digest(lr.state())
+        for f, p in enumerate(frames(3, 2), start=1):  # the previous sequence's training
+            lr.observe("earlier", f, p)
+        srv.server.checkpointer.after_steps(lr)
+        trained_state = lr.state()
+        assert lr.batches >= 1 and state_digest(trained_state) != pretrained
+        sock, name = srv.session()
+        ack = srv.ask(sock, P.encode(P.SeqStart(stream=name, seq="second", reset=True)))
+        assert isinstance(ack, P.Ack) and ack.model_version == lr.version
+        # A learner that dies now (before the sequence's first checkpoint) resumes the reset.
+        newest = C.manifests(tmp_path)[0]
+        assert json.loads(newest.read_text())["version"] == ack.model_version
+        fresh = OnlineLearner("alexnet3", trained_state, CONFIG)
+        assert C.resume(tmp_path, fresh, log=print) == newest
+        assert state_digest(fresh.state()) == pretrained and not fresh.optimizer.state
+        assert isinstance(srv.ask(sock, empty_frame(name, "second", 1)), P.Ack)
+    finally:
+        srv.close()

@@ -27,6 +27,7 @@ from learner_proc.learner import OnlineLearner
 from learner_proc.server import LearnerServer
 from shared import protocol as P
 from shared.archs import arch_spec
+from shared.config import LearnerConfig
 from shared.digest import state_digest
 from shared.models import build_model, describe, model_state
 
@@ -39,14 +40,18 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "external_tracker.p
 
 
 class Server:
-    def __init__(self) -> None:
+    """``config``: the learner's (default: the paper's); ``options``: more of
+    :class:`LearnerServer`'s keyword arguments."""
+
+    def __init__(self, config: LearnerConfig | None = None, **options: Any) -> None:
         torch.manual_seed(0)
-        self.learner = OnlineLearner(ARCH, model_state(build_model(ARCH)))
+        self.learner = OnlineLearner(ARCH, model_state(build_model(ARCH)), config)
         self.dir = tempfile.mkdtemp(prefix="dsr-")
         self.ctx = zmq.Context()
         self.log: list[str] = []
         self.server = LearnerServer(self.learner, f"ipc://{self.dir}/learner.sock",
-                                    log=self.log.append, context=self.ctx, stream_timeout=3600)
+                                    log=self.log.append, context=self.ctx,
+                                    **{"stream_timeout": 3600, **options})
         self.thread = threading.Thread(target=self.server.serve, daemon=True)
         self.thread.start()
         self.names = (f"s{i}" for i in range(10**6))
