@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -158,11 +159,16 @@ def main(argv: list[str] | None = None) -> int:
         server.serve()  # returns on the last bye (--once), SIGTERM or SIGINT
     finally:
         if trace:
-            trace.close()
+            with contextlib.suppress(OSError):  # logged by the server when its writes failed
+                trace.close()
         if auth:
             auth.stop()
     if checkpointer:
-        path = checkpointer.save(learner, "exit")
+        try:
+            path = checkpointer.save(learner, "exit")
+        except OSError as exc:  # the run's results are the tracker's: still a clean exit
+            log(f"could not write the checkpoint on exit in {checkpointer.folder}: {exc}")
+            return 0
         log(f"checkpoint on exit: {path or 'the newest one is current'}; "
             f"{checkpointer.written} written")
     return 0
@@ -171,9 +177,12 @@ def main(argv: list[str] | None = None) -> int:
 def _trace_writer(fh):
     """One JSON line per frame, flushed: a reader at ``seq_done`` finds every frame's line."""
     def write(stream: str, seq: str, frame: int, report) -> None:
-        fh.write(json.dumps({"stream": stream, "seq": seq, "frame": frame,
-                             "triplets": report.triplets, "loss": report.loss}) + "\n")
-        fh.flush()
+        try:
+            fh.write(json.dumps({"stream": stream, "seq": seq, "frame": frame,
+                                 "triplets": report.triplets, "loss": report.loss}) + "\n")
+            fh.flush()
+        except OSError as exc:  # name the file: the server logs it and goes on
+            raise OSError(exc.errno, exc.strerror, fh.name) from exc
     return write
 
 

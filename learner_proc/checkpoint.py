@@ -194,7 +194,11 @@ class Checkpointer:
         if self._saved_at == learner.batches and (self.folder / (
                 _stem(learner.version) + ".json")).exists():
             return None
-        path = write_checkpoint(self.folder, learner, reason)
+        try:
+            path = write_checkpoint(self.folder, learner, reason)
+        except OSError:
+            self._saved_at = learner.batches  # a full disk: the next try K steps on, not at once
+            raise
         self._saved_at = learner.batches
         self.written += 1
         for old in manifests(self.folder)[KEEP:]:

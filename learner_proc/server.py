@@ -119,6 +119,7 @@ class LearnerServer:
         self.errors = 0
         self.dropped_sends = 0
         self.late_messages = 0  # queued by a connection that had closed when they were read
+        self.write_failures: dict[str, int] = {}  # checkpoints, trace: failed writes (_write)
         # Most sessions, selective buffers of one stream, and triplets waiting for a batch seen.
         self.high_water = {"sessions": 0, "buffers": 0, "pending_triplets": 0}
         self._gone: OrderedDict[bytes, None] = OrderedDict()
@@ -166,7 +167,9 @@ class LearnerServer:
         self.log(f"stopped: version {self.learner.version}, {self.learner.batches} batches, "
                  f"{self.errors} refused messages, {self.dropped_sends} sends dropped, "
                  f"{self.late_messages} late messages dropped; high water: "
-                 + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items()))
+                 + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items())
+                 + "".join(f"; {n} failed writes of {what}"
+                           for what, n in self.write_failures.items()))
 
     def _peer_events(self) -> None:
         """Release the session of every connection that closed.
@@ -344,7 +347,8 @@ class LearnerServer:
         elif msg.reset:
             self.learner.reset()
             if self.checkpointer:  # else a crash before the next one resumes the old training
-                self.checkpointer.save(self.learner, "reset")
+                self._write(self._checkpoint_what(), self.checkpointer.save, self.learner,
+                            "reset")
             self.publish(s.hello.stream, msg.seq, 0)
         s.loss_mark, s.skip_mark = len(self.learner.losses), self.learner.skipped
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=0,
@@ -369,13 +373,14 @@ class LearnerServer:
                          f"step(s) skipped ({self.learner.last_skip}), the model kept as it "
                          f"was; {self.learner.skipped} skipped in all")
             if self.trace:
-                self.trace(s.hello.stream, msg.seq, msg.frame, report)
+                self._write("the trace", self.trace, s.hello.stream, msg.seq, msg.frame, report)
             if report.trained:
                 # Before the ack: a due checkpoint holds the version it names. Only every K-th
                 # step is written, so a restart may resume up to K - 1 steps before the last
                 # acked version (the tracker tells the weights by digest, PROTOCOL.md §6).
                 if self.checkpointer:
-                    self.checkpointer.after_steps(self.learner)
+                    self._write(self._checkpoint_what(), self.checkpointer.after_steps,
+                                self.learner)
                 self.publish(s.hello.stream, msg.seq, msg.frame)
         self._note_high_water(s, msg.frame)
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=msg.frame,
@@ -413,6 +418,22 @@ class LearnerServer:
             return
         self.log(f"{s.hello.stream}/{seq}: weights of version {self.learner.version} saved to "
                  f"{path} (digest {digest[:16]})")
+
+    def _checkpoint_what(self) -> str:
+        return f"a checkpoint in {self.checkpointer.folder}"
+
+    def _write(self, what: str, write: Callable[..., object], *args: object) -> None:
+        """``write(*args)``, a write to disk after a step was taken; an OSError there (a full
+        disk, EIO, a folder made read-only) must not turn this ack and every later one into an
+        ``internal`` error: the first failure of ``what`` is logged, later ones are counted
+        (in the log line at the end) and the stream goes on."""
+        try:
+            write(*args)
+        except OSError as exc:
+            failed = self.write_failures[what] = self.write_failures.get(what, 0) + 1
+            if failed == 1:
+                self.log(f"could not write {what}: {exc}; going on without it (later "
+                         "failures are counted, not logged)")
 
     def _note_high_water(self, s: Session, frame: int) -> None:
         buffers = len(self.learner.stream(s.hello.stream).buffers)

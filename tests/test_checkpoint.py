@@ -1,6 +1,7 @@
 """Learner checkpoints (round trip, damaged and foreign files refused, atomicity), non-finite
 steps skipped, and saved weights loadable with ``--weights`` and checked against their sidecar."""
 
+import contextlib
 import json
 
 import numpy as np
@@ -164,6 +165,24 @@ def test_checkpointer_every_k_steps_keeps_the_newest(pretrained, tmp_path):
     assert versions == [8, 6, 4]  # KEEP = 3
     assert len(list(tmp_path.glob("*.npz"))) == 3
     assert ck.save(learner, "exit") is None  # the newest already holds this version
+
+
+def test_a_failed_write_is_tried_again_k_steps_later(pretrained, tmp_path, monkeypatch):
+    learner = OnlineLearner("alexnet3", pretrained, CONFIG)
+    ck = C.Checkpointer(tmp_path, every=2, log=print)
+    ck.start(learner)
+    tries = []
+
+    def full_disk(folder, lr, reason):
+        tries.append(lr.batches)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(C, "write_checkpoint", full_disk)
+    for f, p in enumerate(frames(7, 2), start=1):  # a step a frame from frame 2
+        if learner.observe("s", f, p).trained:
+            with contextlib.suppress(OSError):  # the server logs it and goes on
+                ck.after_steps(learner)
+    assert learner.batches == 6 and tries == [2, 4, 6] and ck.written == 0
 
 
 # ------------------------------------------------------------------ non-finite steps

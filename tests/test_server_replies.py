@@ -6,6 +6,7 @@ weights (these tests are about replies, not learning), so nothing is downloaded 
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import inspect
 import re
@@ -307,3 +308,58 @@ def test_example_does_not_act_on_a_header_with_a_repeated_key():
     ack = P.encode(P.Ack(stream="s", seq="q", frame=1, model_version=2))
     with pytest.raises(ext.LearnerError, match="twice"):
         client._take(with_pair(ack, b"\xa5frame", b"\x05"))
+
+
+# ------------------------------------------------------- a disk that fails after a step (§3)
+
+
+def learning_frames(n: int, objects: int = 2):
+    """Frames whose buffers fill at once: with buffers of 2 and batches of 2, a step a frame
+    from frame 2 (test_learner.frames)."""
+    from test_learner import frames
+    return frames(n, objects)
+
+
+def test_a_failing_checkpoint_or_trace_write_still_acks_and_pushes(monkeypatch, tmp_path):
+    import errno
+    import os
+
+    import learner_proc.checkpoint as C
+    from learner_proc.__main__ import _trace_writer
+
+    def full_disk(folder, learner, reason):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder / "ckpt.npz"))
+
+    monkeypatch.setattr(C, "write_checkpoint", full_disk)
+    trace = open("/dev/full", "w")  # every flush fails with ENOSPC  # noqa: SIM115
+    srv = Server(LearnerConfig(buffer_length=2, batch_size=2),
+                 checkpointer=C.Checkpointer(tmp_path, every=1, log=print),
+                 trace=_trace_writer(trace))
+    try:
+        sock, name = srv.dealer(), "disk"
+        hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=True)
+        assert isinstance(srv.ask(sock, P.encode(hello)), P.Welcome)
+        assert isinstance(srv.ask(sock, P.encode(P.SeqStart(stream=name, seq="q",
+                                                             reset=False))), P.Ack)
+        pushed = []
+        for f, patches in enumerate(learning_frames(4), start=1):
+            sock.send_multipart(P.encode(P.Frame(stream=name, seq="q", frame=f,
+                                                 boxes=np.ones((2, 4)), patches=patches)))
+            reply = srv.recv(sock)
+            while isinstance(reply, P.Weights):
+                pushed.append(reply.version)
+                reply = srv.recv(sock)
+            assert isinstance(reply, P.Ack) and reply.frame == f, reply
+        assert srv.learner.batches >= 2 and pushed and pushed[-1] == srv.learner.version
+        assert srv.server.errors == 0
+        failed = [line for line in srv.log if line.startswith("could not write")]
+        assert len(failed) == 2, failed  # each once, naming the file
+        assert any(f"a checkpoint in {tmp_path}" in line and "No space left" in line
+                   for line in failed)
+        assert any("the trace" in line and "/dev/full" in line for line in failed)
+        assert srv.server.write_failures == {f"a checkpoint in {tmp_path}": 3,
+                                             "the trace": 4}
+    finally:
+        srv.close()
+        with contextlib.suppress(OSError):  # what it still holds cannot be written either
+            trace.close()
