@@ -38,6 +38,13 @@ PROGRESS_EVERY = 1000  # frames of a stream between two progress lines in the lo
 # Connections closed under a session, remembered so that messages already queued from them are
 # dropped quietly instead of refused one by one (routing ids are never reused by a socket).
 MAX_GONE = 1024
+# Weights pushed to a stream that has sent nothing since (PROTOCOL.md §6). A stream's own frame
+# causes at most one push before its ack (and a reset one), so only weights that other streams
+# trained while this one is silent (stalled, SIGSTOPped) are held back beyond it: without a
+# bound, every step queued a fresh message for it (~10 MB for AlexNet3, 59 MB for VGG16), up
+# to SNDHWM (1000) of them. A client that comes back needs none of them: an async one applies
+# the next push, a deterministic one asks get_weights for an ack's version it never received.
+MAX_UNANSWERED_PUSHES = 4
 LOG = Callable[[str], None]
 
 
@@ -67,6 +74,7 @@ class Session:
     loss_mark: int = 0  # index into learner.losses where the current sequence began
     skip_mark: int = 0  # learner.skipped where the current sequence began
     fd: int | None = None  # the connection's file descriptor: its monitor events name it
+    pushes: int = 0  # weights pushed since its last message (MAX_UNANSWERED_PUSHES)
 
 
 class LearnerServer:
@@ -119,6 +127,7 @@ class LearnerServer:
         self.errors = 0
         self.dropped_sends = 0
         self.late_messages = 0  # queued by a connection that had closed when they were read
+        self.withheld_pushes = 0  # not sent to a stream silent for MAX_UNANSWERED_PUSHES
         self.write_failures: dict[str, int] = {}  # checkpoints, trace: failed writes (_write)
         # Most sessions, selective buffers of one stream, and triplets waiting for a batch seen.
         self.high_water = {"sessions": 0, "buffers": 0, "pending_triplets": 0}
@@ -166,7 +175,8 @@ class LearnerServer:
         self.sock.close(0)
         self.log(f"stopped: version {self.learner.version}, {self.learner.batches} batches, "
                  f"{self.errors} refused messages, {self.dropped_sends} sends dropped, "
-                 f"{self.late_messages} late messages dropped; high water: "
+                 f"{self.late_messages} late messages dropped, {self.withheld_pushes} "
+                 "weights pushes withheld from silent streams; high water: "
                  + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items())
                  + "".join(f"; {n} failed writes of {what}"
                            for what, n in self.write_failures.items()))
@@ -249,8 +259,13 @@ class LearnerServer:
     def publish(self, stream: str = "", seq: str = "", frame: int = 0) -> None:
         parts = self._current_weights(stream, seq, frame)[1]
         for ident, s in list(self.sessions.items()):
-            if s.hello.weights:
-                self.send(ident, parts)
+            if not s.hello.weights:
+                continue
+            if s.pushes >= MAX_UNANSWERED_PUSHES:
+                self.withheld_pushes += 1
+                continue
+            s.pushes += 1
+            self.send(ident, parts)
 
     # ---------------------------------------------------------------- handling
 
@@ -270,7 +285,7 @@ class LearnerServer:
             return
         session = self.sessions.get(identity)
         if session is not None:
-            session.last_seen = time.monotonic()
+            session.last_seen, session.pushes = time.monotonic(), 0
         try:
             self._dispatch(identity, session, msg)
         except P.ProtocolError as exc:

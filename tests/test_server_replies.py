@@ -363,3 +363,57 @@ def test_a_failing_checkpoint_or_trace_write_still_acks_and_pushes(monkeypatch, 
         srv.close()
         with contextlib.suppress(OSError):  # what it still holds cannot be written either
             trace.close()
+
+
+# ----------------------------------------------- §6: pushes to a stream that says nothing
+
+
+def hello_weights(srv: Server, name: str) -> zmq.Socket:
+    sock = srv.dealer()
+    hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=True)
+    assert isinstance(srv.ask(sock, P.encode(hello)), P.Welcome)
+    return sock
+
+
+def train_frames(srv: Server, sock: zmq.Socket, name: str, frames, start: int) -> list[int]:
+    """Send ``frames`` as frames ``start``, ``start + 1``, ...; the versions pushed before
+    their acks."""
+    pushed = []
+    for f, patches in enumerate(frames, start=start):
+        sock.send_multipart(P.encode(P.Frame(stream=name, seq="q", frame=f,
+                                             boxes=np.ones((len(patches), 4)), patches=patches)))
+        while isinstance(reply := srv.recv(sock), P.Weights):
+            pushed.append(reply.version)
+        assert isinstance(reply, P.Ack) and reply.frame == f, reply
+    return pushed
+
+
+def weights_waiting(sock: zmq.Socket) -> list[int]:
+    got = []
+    while sock.poll(QUIET_MS, zmq.POLLIN):
+        msg = P.decode(sock.recv_multipart())
+        assert isinstance(msg, P.Weights), msg
+        got.append(msg.version)
+    return got
+
+
+def test_a_silent_stream_is_pushed_a_bounded_number_of_versions():
+    srv = Server(LearnerConfig(buffer_length=2, batch_size=2))
+    try:
+        quiet = hello_weights(srv, "quiet")  # connected, then silent: a stalled tracker
+        busy = hello_weights(srv, "busy")
+        busy.send_multipart(P.encode(P.SeqStart(stream="busy", seq="q", reset=False)))
+        assert isinstance(srv.recv(busy), P.Ack)
+        frames = list(learning_frames(12))
+        pushed = train_frames(srv, busy, "busy", frames[:8], 1)  # a step a frame from 2
+        assert pushed == list(range(1, 8))  # the stream that talks gets every version
+        limit = server_module.MAX_UNANSWERED_PUSHES
+        assert weights_waiting(quiet) == pushed[:limit]
+        assert srv.server.withheld_pushes == len(pushed) - limit
+        # It speaks again: it catches up (get_weights, PROTOCOL §6), and pushes resume.
+        now = srv.ask(quiet, P.encode(P.GetWeights(stream="quiet")))
+        assert isinstance(now, P.Weights) and now.version == srv.learner.version
+        more = train_frames(srv, busy, "busy", frames[8:], 9)
+        assert len(more) == 4 and weights_waiting(quiet) == more[:limit]
+    finally:
+        srv.close()
