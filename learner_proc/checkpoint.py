@@ -82,8 +82,9 @@ def read_checkpoint(path: Path, learner: OnlineLearner,
     Raises
     ------
     CheckpointError
-        The manifest is unreadable or for another model; the ``.npz`` is missing, does not
-        match the manifest's SHA-256, or holds other names, shapes or dtypes than the model's
+        The manifest is unreadable, lacks a field or is for another model; the ``.npz`` is
+        missing or unreadable, does not match the manifest's SHA-256, holds a member that is
+        not an array, or other names, shapes or dtypes than the model's
         weights (and, if any, Adam's full state), or a non-finite value.
     """
     try:
@@ -95,17 +96,21 @@ def read_checkpoint(path: Path, learner: OnlineLearner,
             raise CheckpointError(f"{path}: not a {FORMAT} version {FORMAT_VERSION} manifest")
         if not all(type(v) is int and v >= 0 for v in counters.values()):
             raise CheckpointError(f"{path}: counters are not non-negative ints: {counters}")
+        if meta["model"] != learner.arch:
+            raise CheckpointError(f"{path}: a {meta['model']!r} checkpoint, this learner runs "
+                                  f"{learner.arch}")
     except CheckpointError:
         raise
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: unreadable manifest ({type(exc).__name__}: {exc})"
                               ) from exc
-    if meta["model"] != learner.arch:
-        raise CheckpointError(f"{path}: a {meta['model']!r} checkpoint, this learner runs "
-                              f"{learner.arch}")
     if data.parent != path.parent or not data.is_file():
         raise CheckpointError(f"{path}: its data file {data} is missing")
-    if (got := file_sha256(data)) != want_sha:
+    try:
+        got = file_sha256(data)
+    except OSError as exc:  # e.g. no permission to read it
+        raise CheckpointError(f"{data}: unreadable ({exc})") from exc
+    if got != want_sha:
         raise CheckpointError(f"{data}: SHA-256 {got[:16]} does not match its manifest's "
                               f"{str(want_sha)[:16]}: the file is damaged")
     try:
@@ -122,6 +127,8 @@ def read_checkpoint(path: Path, learner: OnlineLearner,
                               f"{extra}, missing {missing}")
     for key, shape in want.items():
         arr = arrays[key]
+        if not isinstance(arr, np.ndarray):  # np.load gives a member not named .npy as bytes
+            raise CheckpointError(f"{data}: {key!r} is not an array (.npy) member")
         if arr.shape != shape or arr.dtype != np.float32:
             raise CheckpointError(f"{data}: {key!r} is {arr.dtype} {arr.shape}, expected "
                                   f"float32 {shape}")

@@ -139,6 +139,71 @@ def test_other_model_or_garbage_manifest_refused(pretrained, tmp_path):
         C.read_checkpoint(path, learner)
 
 
+def _older_and_newer(pretrained, tmp_path):
+    """Two checkpoints; returns the older's manifest and version, the newer's manifest."""
+    learner = trained(pretrained, n_frames=3)
+    older = C.write_checkpoint(tmp_path, learner, "test")
+    version = learner.version
+    for f, p in enumerate(frames(2, 2, seed=1), start=20):
+        learner.observe("s", f, p)
+    return older, version, C.write_checkpoint(tmp_path, learner, "test")
+
+
+def _resumes_the_older(pretrained, tmp_path, older, version, names: str) -> str:
+    logs: list[str] = []
+    fresh = OnlineLearner("alexnet3", pretrained, CONFIG)
+    assert C.resume(tmp_path, fresh, log=logs.append) == older
+    assert fresh.version == version and "refused" in logs[0] and names in logs[0], logs
+    return logs[0]
+
+
+def test_manifest_without_a_model_is_refused_and_the_older_one_loaded(pretrained, tmp_path):
+    older, version, newer = _older_and_newer(pretrained, tmp_path)
+    meta = json.loads(newer.read_text())
+    del meta["model"]
+    newer.write_text(json.dumps(meta))
+    line = _resumes_the_older(pretrained, tmp_path, older, version, str(newer))
+    assert "unreadable manifest (KeyError: 'model')" in line
+
+
+def test_unreadable_data_file_is_refused_and_the_older_one_loaded(pretrained, tmp_path,
+                                                                 monkeypatch):
+    older, version, newer = _older_and_newer(pretrained, tmp_path)
+    data = newer.with_suffix(".npz")
+    real = C.file_sha256
+
+    def no_permission(path):
+        if path == data:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+
+    monkeypatch.setattr(C, "file_sha256", no_permission)  # root reads any file: a stand-in
+    line = _resumes_the_older(pretrained, tmp_path, older, version, str(data))
+    assert "Permission denied" in line
+
+
+def test_npz_member_that_is_not_an_array_is_refused(pretrained, tmp_path):
+    import io
+    import zipfile
+
+    older, version, newer = _older_and_newer(pretrained, tmp_path)
+    data = newer.with_suffix(".npz")
+    with np.load(data) as z:
+        arrays = {k: z[k] for k in z.files}
+    with zipfile.ZipFile(data, "w") as zf:
+        for k, v in arrays.items():
+            if k == "model:0.bias":  # not in .npy format: np.load hands its raw bytes back
+                zf.writestr(k, v.tobytes())
+                continue
+            buf = io.BytesIO()
+            np.save(buf, v)
+            zf.writestr(f"{k}.npy", buf.getvalue())
+    meta = json.loads(newer.read_text())
+    newer.write_text(json.dumps({**meta, "sha256": C.file_sha256(data)}))
+    line = _resumes_the_older(pretrained, tmp_path, older, version, str(data))
+    assert "'model:0.bias' is not an array" in line
+
+
 def test_leftover_tmp_and_manifestless_data_are_ignored(pretrained, tmp_path):
     learner = trained(pretrained, n_frames=3)
     good = C.write_checkpoint(tmp_path, learner, "test")
