@@ -54,7 +54,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "with a digest sidecar <seq>.weights.json (loadable with --weights)")
     p.add_argument("--trace", metavar="FILE",
                    help="write one JSON line per observed frame (stream, seq, frame, triplets, "
-                        "loss) to FILE, for plots")
+                        "loss) to FILE, for plots (emptied at start; with --resume appended to)")
     p.add_argument("--curve-secret", metavar="FILE",
                    help="CURVE: the learner's server.key_secret (from `python -m learner_proc "
                         "keygen DIR`); required to bind anything but ipc://, inproc:// or a "
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         checkpointer.start(learner)
     if args.fault_at_frame:
         _inject_fault(learner, args.fault_at_frame)
-    trace = open(args.trace, "w") if args.trace else None  # noqa: SIM115 - open while serving
+    trace = _open_trace(Path(args.trace), args.resume) if args.trace else None
     server = LearnerServer(learner, args.endpoint, once=args.once,
                            stream_timeout=args.stream_timeout, checkpointer=checkpointer,
                            save_weights=args.save_weights,
@@ -172,6 +172,23 @@ def main(argv: list[str] | None = None) -> int:
         log(f"checkpoint on exit: {path or 'the newest one is current'}; "
             f"{checkpointer.written} written")
     return 0
+
+
+def _open_trace(path: Path, resume: bool):
+    """The trace file, open while serving: emptied by a fresh start; a restart (``resume``)
+    appends, so that what its predecessors traced stays, after a newline if one was killed
+    mid-line (readers skip that torn line, not the next one)."""
+    if not resume:
+        return open(path, "w")
+    torn = False
+    if path.is_file() and path.stat().st_size:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+    fh = open(path, "a")  # noqa: SIM115 - closed by main
+    if torn:
+        fh.write("\n")
+    return fh
 
 
 def _trace_writer(fh):

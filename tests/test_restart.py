@@ -143,3 +143,26 @@ def test_no_restart_once_the_run_is_being_stopped(signalled):
     sup.poll()
     sup.poll()
     assert spawned[-1] == ["learner"] and sup.restarted == 1
+
+
+def test_a_restarted_learner_appends_to_the_trace(tmp_path):
+    from learner_proc.__main__ import _open_trace, _trace_writer
+    from learner_proc.learner import StepReport
+    from tracker_proc.plots import read_trace
+
+    path = tmp_path / "learner_trace.jsonl"
+    path.write_text("stale line of an earlier run\n")
+
+    def trace(resume: bool, frames: range) -> None:
+        fh = _open_trace(path, resume)
+        write = _trace_writer(fh)
+        for f in frames:
+            write("s", "q", f, StepReport(triplets=f, trained=False))
+        fh.close()
+
+    trace(False, range(1, 4))  # the first learner: a fresh trace
+    with open(path, "a") as fh:
+        fh.write('{"stream": "s", "seq": "q", "fra')  # killed mid-line
+    trace(True, range(3, 6))  # restarted: frame 3 resent
+    assert read_trace(path, "q") == {f: f for f in range(1, 6)}
+    assert "stale" not in path.read_text()
