@@ -174,7 +174,10 @@ def main(argv: list[str] | None = None) -> int:
             if tracker.poll() is None:
                 tracker.kill()
                 tracker.wait()
-            learner.stop(graceful=args.mode == "deterministic" and not shutdown.signum)
+            # A tracker that failed may have said no bye (killed, or its learner lost), and a
+            # learner then waits for one (--once): no 30 s wait for it.
+            learner.stop(graceful=args.mode == "deterministic" and not shutdown.signum
+                         and tracker.returncode == 0)
     return shutdown.status(rc)
 
 

@@ -34,7 +34,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="what the CNN computes in (see launch.py --help; default auto)")
     p.add_argument("--easy-positives", action="store_true")
     p.add_argument("--random-negatives", action="store_true")
-    p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
+    p.add_argument("--once", action="store_true",
+                   help="exit after the last stream says bye (not when it was dropped for "
+                        "silence or a closed connection: its tracker may reconnect)")
     p.add_argument("--stream-timeout", type=float, default=600.0,
                    help="seconds of silence after which a stream is dropped (a stream whose "
                         "connection closes is dropped at once)")

@@ -84,7 +84,8 @@ class LearnerServer:
     ----------
     learner : the model and its buffers
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
-    once : exit after the last stream says bye (how ``launch.py`` runs it)
+    once : exit when no stream is left and the last one to go said bye (how ``launch.py``
+        runs it); a stream dropped for silence or a closed connection does not end it
     stream_timeout : seconds of silence after which a stream is dropped
     checkpointer : writes checkpoints as steps are taken and at each reset
         (:mod:`learner_proc.checkpoint`)
@@ -133,7 +134,11 @@ class LearnerServer:
         self.high_water = {"sessions": 0, "buffers": 0, "pending_triplets": 0}
         self._gone: OrderedDict[bytes, None] = OrderedDict()
         self._stop = False
-        self._served_any = False
+        # Whether the session that ended last ended by bye: only then does ``once`` exit. A
+        # session released by its connection closing or by silence may be a tracker about to
+        # reconnect (it closes its old connections first), and launch.py restarts no learner
+        # that exited 0.
+        self._bye_ended = False
         self._weights: tuple[int, P.Weights, list] | None = None
 
     # ---------------------------------------------------------------- loop
@@ -168,7 +173,7 @@ class LearnerServer:
             if time.monotonic() >= next_expiry:
                 self._expire_silent()
                 next_expiry = time.monotonic() + 1.0
-            if self.once and self._served_any and not self.sessions:
+            if self.once and self._bye_ended and not self.sessions:
                 break
         self.sock.disable_monitor()
         self._monitor.close(0)
@@ -322,7 +327,7 @@ class LearnerServer:
         elif isinstance(msg, P.GetWeights):
             self.send(identity, self.weights_parts())
         elif isinstance(msg, P.Bye):
-            self._close(identity)
+            self._close(identity, bye=True)
         else:
             raise P.ProtocolError(f"{msg.TYPE} is sent by the learner, not to it")
 
@@ -341,7 +346,6 @@ class LearnerServer:
         if len(self.sessions) >= MAX_STREAMS:
             raise P.ProtocolError(f"hello: already serving {MAX_STREAMS} streams")
         self.sessions[identity] = Session(identity, msg)
-        self._served_any = True
         self.send(identity, P.Welcome(
             stream=msg.stream, model=self.learner.arch, patch_size=self.spec.patch_size,
             norm=self.spec.norm, model_version=self.learner.version,
@@ -460,8 +464,9 @@ class LearnerServer:
                      f"{buffers} buffers, {len(self.learner.pending)} triplets pending, "
                      f"{len(self.sessions)} streams")
 
-    def _close(self, identity: bytes) -> None:
+    def _close(self, identity: bytes, bye: bool = False) -> None:
         s = self.sessions.pop(identity, None)
         if s is not None:
+            self._bye_ended = bye
             self.learner.drop_stream(s.hello.stream)
             self.log(f"stream {s.hello.stream!r} closed")

@@ -243,14 +243,24 @@ def test_silent_stream_is_dropped_and_bye_frees_the_name(short_dir, zctx):
     assert "stream 'cam-b' closed" in text
 
 
-def test_once_learner_exits_when_its_last_stream_times_out(short_dir, zctx):
+def test_once_learner_outlives_a_stream_that_timed_out_and_exits_on_bye(short_dir, zctx):
     endpoint = f"ipc://{short_dir}/learner.sock"
     log = short_dir / "learner.log"
     learner = start_learner(endpoint, log, "--once", "--stream-timeout", "1")
     try:
         client = Client(zctx, endpoint)
         assert isinstance(client.hello("cam-a", REPLY_MS), P.Welcome)
-        rc = learner.wait(15)  # 1 s of silence, then the next expiry sweep
+        # Silent past the timeout (a stalled tracker): dropped, but the learner stays, for the
+        # tracker may come back (launch.py restarts no learner that exited 0).
+        deadline = time.monotonic() + 15
+        while "silent for 1s: dropped" not in log.read_text():
+            assert learner.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        time.sleep(1.5)
+        assert learner.poll() is None, log.read_text()[-2000:]
+        assert isinstance(client.hello("cam-a"), P.Welcome)  # back: served again
+        client.sock.send_multipart(P.encode(P.Bye(stream="cam-a")))
+        rc = learner.wait(15)
     finally:
         if learner.poll() is None:
             learner.kill()

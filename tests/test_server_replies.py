@@ -14,6 +14,7 @@ import shutil
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -415,5 +416,34 @@ def test_a_silent_stream_is_pushed_a_bounded_number_of_versions():
         assert isinstance(now, P.Weights) and now.version == srv.learner.version
         more = train_frames(srv, busy, "busy", frames[8:], 9)
         assert len(more) == 4 and weights_waiting(quiet) == more[:limit]
+    finally:
+        srv.close()
+
+
+# ---------------------------------------------------------------- §4: --once ends on bye
+
+
+def test_once_ends_on_the_last_bye_not_on_a_closed_connection_or_silence():
+    srv = Server(once=True, stream_timeout=0.5)
+    try:
+        lost, name = srv.session(seq="q")
+        lost.close(0)  # its tracker reconnects: the old connection goes first
+        deadline = time.monotonic() + 10
+        while srv.server.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not srv.server.sessions and "its connection closed" in " ".join(srv.log)
+        quiet, _ = srv.session()  # and one that goes silent past the stream timeout
+        deadline = time.monotonic() + 10
+        while srv.server.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not srv.server.sessions and any("silent for" in line for line in srv.log)
+        time.sleep(0.5)
+        assert srv.thread.is_alive() and not quiet.closed  # still serving a new connection
+        back = srv.dealer()
+        hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=False)
+        assert isinstance(srv.ask(back, P.encode(hello)), P.Welcome)
+        back.send_multipart(P.encode(P.Bye(stream=name)))
+        srv.thread.join(10)
+        assert not srv.thread.is_alive() and srv.log[-1].startswith("stopped:")
     finally:
         srv.close()
