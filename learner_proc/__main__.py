@@ -12,6 +12,7 @@ from pathlib import Path
 
 import zmq
 
+from learner_proc import log
 from learner_proc.checkpoint import DEFAULT_EVERY
 from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
@@ -91,7 +92,7 @@ def keygen_main(argv: list[str]) -> int:
     try:
         written = keygen(args.dir, args.client or ["client"])
     except CurveError as exc:
-        print(f"[learner] error: {exc}", file=sys.stderr)
+        log(f"error: {exc}")
         return 2
     for path in written:
         print(path)
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         return keygen_main(argv[1:])
     args = parse_args(argv)
     if args.resume and not args.checkpoint_dir:
-        print("[learner] error: --resume needs --checkpoint-dir", file=sys.stderr)
+        log("error: --resume needs --checkpoint-dir")
         return 2
     from learner_proc.security import check_binding, server_keys, start_authenticator
     from shared.curve import CurveError
@@ -113,27 +114,24 @@ def main(argv: list[str] | None = None) -> int:
         check_binding(args.endpoint, args.curve_secret, args.curve_allow, args.insecure)
         curve = server_keys(args.curve_secret) if args.curve_secret else None
         auth = start_authenticator(zmq.Context.instance(), args.curve_allow,
-                                   log=lambda m: print(f"[learner] {m}", file=sys.stderr)
-                                   ) if curve else None
+                                   log=log) if curve else None
     except CurveError as exc:
-        print(f"[learner] error: {exc}", file=sys.stderr)
+        log(f"error: {exc}")
         return 2
     if args.insecure:
-        print(f"[learner] WARNING: --insecure: {args.endpoint} takes any client, unencrypted; "
-              "anyone who can reach it can stream frames to this learner and read its weights",
-              file=sys.stderr)
+        log(f"WARNING: --insecure: {args.endpoint} takes any client, unencrypted; anyone who "
+            "can reach it can stream frames to this learner and read its weights")
     device = configure_torch(args.device, args.threads, args.seed)
     precision, why = resolve_precision(args.precision, device)
-    print(f"[learner] precision: {precision} ({why}), device {device}", file=sys.stderr)
+    log(f"precision: {precision} ({why}), device {device}")
     from learner_proc.learner import OnlineLearner
     from learner_proc.server import LearnerServer
     from shared.weights import WeightsError, load_pretrained
 
     try:
-        state = load_pretrained(args.model, args.weights,
-                                log=lambda m: print(f"[learner] {m}", file=sys.stderr))
+        state = load_pretrained(args.model, args.weights, log=log)
     except WeightsError as exc:
-        print(f"[learner] error: {exc}", file=sys.stderr)
+        log(f"error: {exc}")
         return 2
     config = LearnerConfig(easy_positives=args.easy_positives,
                            random_negatives=args.random_negatives, seed=args.seed)
@@ -203,10 +201,6 @@ def _trace_writer(fh):
         except OSError as exc:  # name the file: the server logs it and goes on
             raise OSError(exc.errno, exc.strerror, fh.name) from exc
     return write
-
-
-def log(line: str) -> None:
-    print(f"[learner] {line}", file=sys.stderr, flush=True)
 
 
 def _inject_fault(learner, spec: str) -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import signal
-import sys
 import time
 import traceback
 from collections import OrderedDict
@@ -26,6 +25,7 @@ from pathlib import Path
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
+from learner_proc import log as stderr_log
 from learner_proc.checkpoint import Checkpointer
 from learner_proc.learner import OnlineLearner
 from shared import protocol as P
@@ -46,10 +46,6 @@ MAX_GONE = 1024
 # the next push, a deterministic one asks get_weights for an ack's version it never received.
 MAX_UNANSWERED_PUSHES = 4
 LOG = Callable[[str], None]
-
-
-def _stderr(line: str) -> None:
-    print(f"[learner] {line}", file=sys.stderr, flush=True)
 
 
 def _source_fd(part: zmq.Frame) -> int:
@@ -99,7 +95,7 @@ class LearnerServer:
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
-                 stream_timeout: float = 600.0, log: LOG = _stderr,
+                 stream_timeout: float = 600.0, log: LOG = stderr_log,
                  context: zmq.Context | None = None, checkpointer: Checkpointer | None = None,
                  save_weights: str | Path | None = None,
                  trace: Callable[..., None] | None = None,

@@ -51,3 +51,12 @@ def test_every_package_is_installed():
     text = (ROOT / "pyproject.toml").read_text()
     for package in PACKAGES:
         assert f'"{package}"' in text, f"{package} is missing from pyproject.toml"
+
+
+def test_the_learner_logs_through_one_function():
+    import learner_proc
+    import learner_proc.__main__ as main
+    from learner_proc.server import LearnerServer
+
+    assert main.log is learner_proc.log
+    assert LearnerServer.__init__.__kwdefaults__["log"] is learner_proc.log
