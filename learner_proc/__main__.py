@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import zmq
 
+from learner_proc import log
 from learner_proc.checkpoint import DEFAULT_EVERY
 from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
@@ -33,7 +35,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="what the CNN computes in (see launch.py --help; default auto)")
     p.add_argument("--easy-positives", action="store_true")
     p.add_argument("--random-negatives", action="store_true")
-    p.add_argument("--once", action="store_true", help="exit after the last stream says bye")
+    p.add_argument("--once", action="store_true",
+                   help="exit after the last stream says bye (not when it was dropped for "
+                        "silence or a closed connection: its tracker may reconnect)")
     p.add_argument("--stream-timeout", type=float, default=600.0,
                    help="seconds of silence after which a stream is dropped (a stream whose "
                         "connection closes is dropped at once)")
@@ -42,7 +46,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "without --resume, a start clears the ckpt-* files already there")
     p.add_argument("--checkpoint-every", type=int, default=DEFAULT_EVERY, metavar="K",
                    help=f"with --checkpoint-dir: a checkpoint every K optimisation steps "
-                        f"(0: only on exit), and one on exit, SIGTERM included "
+                        f"(0: no periodic ones), one at each reset of the model (seq_start "
+                        f"with reset) and one on exit, SIGTERM included "
                         f"(default: {DEFAULT_EVERY})")
     p.add_argument("--resume", action="store_true",
                    help="start from the newest valid checkpoint in --checkpoint-dir (refused "
@@ -52,7 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "with a digest sidecar <seq>.weights.json (loadable with --weights)")
     p.add_argument("--trace", metavar="FILE",
                    help="write one JSON line per observed frame (stream, seq, frame, triplets, "
-                        "loss) to FILE, for plots")
+                        "loss) to FILE, for plots (emptied at start; with --resume appended to)")
     p.add_argument("--curve-secret", metavar="FILE",
                    help="CURVE: the learner's server.key_secret (from `python -m learner_proc "
                         "keygen DIR`); required to bind anything but ipc://, inproc:// or a "
@@ -87,7 +92,7 @@ def keygen_main(argv: list[str]) -> int:
     try:
         written = keygen(args.dir, args.client or ["client"])
     except CurveError as exc:
-        print(f"[learner] error: {exc}", file=sys.stderr)
+        log(f"error: {exc}")
         return 2
     for path in written:
         print(path)
@@ -100,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         return keygen_main(argv[1:])
     args = parse_args(argv)
     if args.resume and not args.checkpoint_dir:
-        print("[learner] error: --resume needs --checkpoint-dir", file=sys.stderr)
+        log("error: --resume needs --checkpoint-dir")
         return 2
     from learner_proc.security import check_binding, server_keys, start_authenticator
     from shared.curve import CurveError
@@ -109,27 +114,24 @@ def main(argv: list[str] | None = None) -> int:
         check_binding(args.endpoint, args.curve_secret, args.curve_allow, args.insecure)
         curve = server_keys(args.curve_secret) if args.curve_secret else None
         auth = start_authenticator(zmq.Context.instance(), args.curve_allow,
-                                   log=lambda m: print(f"[learner] {m}", file=sys.stderr)
-                                   ) if curve else None
+                                   log=log) if curve else None
     except CurveError as exc:
-        print(f"[learner] error: {exc}", file=sys.stderr)
+        log(f"error: {exc}")
         return 2
     if args.insecure:
-        print(f"[learner] WARNING: --insecure: {args.endpoint} takes any client, unencrypted; "
-              "anyone who can reach it can stream frames to this learner and read its weights",
-              file=sys.stderr)
+        log(f"WARNING: --insecure: {args.endpoint} takes any client, unencrypted; anyone who "
+            "can reach it can stream frames to this learner and read its weights")
     device = configure_torch(args.device, args.threads, args.seed)
     precision, why = resolve_precision(args.precision, device)
-    print(f"[learner] precision: {precision} ({why}), device {device}", file=sys.stderr)
+    log(f"precision: {precision} ({why}), device {device}")
     from learner_proc.learner import OnlineLearner
     from learner_proc.server import LearnerServer
     from shared.weights import WeightsError, load_pretrained
 
     try:
-        state = load_pretrained(args.model, args.weights,
-                                log=lambda m: print(f"[learner] {m}", file=sys.stderr))
+        state = load_pretrained(args.model, args.weights, log=log)
     except WeightsError as exc:
-        print(f"[learner] error: {exc}", file=sys.stderr)
+        log(f"error: {exc}")
         return 2
     config = LearnerConfig(easy_positives=args.easy_positives,
                            random_negatives=args.random_negatives, seed=args.seed)
@@ -148,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         checkpointer.start(learner)
     if args.fault_at_frame:
         _inject_fault(learner, args.fault_at_frame)
-    trace = open(args.trace, "w") if args.trace else None  # noqa: SIM115 - open while serving
+    trace = _open_trace(Path(args.trace), args.resume) if args.trace else None
     server = LearnerServer(learner, args.endpoint, once=args.once,
                            stream_timeout=args.stream_timeout, checkpointer=checkpointer,
                            save_weights=args.save_weights,
@@ -157,27 +159,48 @@ def main(argv: list[str] | None = None) -> int:
         server.serve()  # returns on the last bye (--once), SIGTERM or SIGINT
     finally:
         if trace:
-            trace.close()
+            with contextlib.suppress(OSError):  # logged by the server when its writes failed
+                trace.close()
         if auth:
             auth.stop()
     if checkpointer:
-        path = checkpointer.save(learner, "exit")
+        try:
+            path = checkpointer.save(learner, "exit")
+        except OSError as exc:  # the run's results are the tracker's: still a clean exit
+            log(f"could not write the checkpoint on exit in {checkpointer.folder}: {exc}")
+            return 0
         log(f"checkpoint on exit: {path or 'the newest one is current'}; "
             f"{checkpointer.written} written")
     return 0
 
 
+def _open_trace(path: Path, resume: bool):
+    """The trace file, open while serving: emptied by a fresh start; a restart (``resume``)
+    appends, so that what its predecessors traced stays, after a newline if one was killed
+    mid-line (readers skip that torn line, not the next one)."""
+    if not resume:
+        return open(path, "w")
+    torn = False
+    if path.is_file() and path.stat().st_size:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+    fh = open(path, "a")  # noqa: SIM115 - closed by main
+    if torn:
+        fh.write("\n")
+    return fh
+
+
 def _trace_writer(fh):
     """One JSON line per frame, flushed: a reader at ``seq_done`` finds every frame's line."""
     def write(stream: str, seq: str, frame: int, report) -> None:
-        fh.write(json.dumps({"stream": stream, "seq": seq, "frame": frame,
-                             "triplets": report.triplets, "loss": report.loss}) + "\n")
-        fh.flush()
+        try:
+            fh.write(json.dumps({"stream": stream, "seq": seq, "frame": frame,
+                                 "triplets": report.triplets, "loss": report.loss}) + "\n")
+            fh.flush()
+        except OSError as exc:  # name the file: the server logs it and goes on
+            raise OSError(exc.errno, exc.strerror, fh.name) from exc
     return write
-
-
-def log(line: str) -> None:
-    print(f"[learner] {line}", file=sys.stderr, flush=True)
 
 
 def _inject_fault(learner, spec: str) -> None:

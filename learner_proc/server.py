@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import signal
-import sys
 import time
 import traceback
 from collections import OrderedDict
@@ -26,6 +25,7 @@ from pathlib import Path
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
+from learner_proc import log as stderr_log
 from learner_proc.checkpoint import Checkpointer
 from learner_proc.learner import OnlineLearner
 from shared import protocol as P
@@ -38,11 +38,14 @@ PROGRESS_EVERY = 1000  # frames of a stream between two progress lines in the lo
 # Connections closed under a session, remembered so that messages already queued from them are
 # dropped quietly instead of refused one by one (routing ids are never reused by a socket).
 MAX_GONE = 1024
+# Weights pushed to a stream that has sent nothing since (PROTOCOL.md §6). A stream's own frame
+# causes at most one push before its ack (and a reset one), so only weights that other streams
+# trained while this one is silent (stalled, SIGSTOPped) are held back beyond it: without a
+# bound, every step queued a fresh message for it (~10 MB for AlexNet3, 59 MB for VGG16), up
+# to SNDHWM (1000) of them. A client that comes back needs none of them: an async one applies
+# the next push, a deterministic one asks get_weights for an ack's version it never received.
+MAX_UNANSWERED_PUSHES = 4
 LOG = Callable[[str], None]
-
-
-def _stderr(line: str) -> None:
-    print(f"[learner] {line}", file=sys.stderr, flush=True)
 
 
 def _source_fd(part: zmq.Frame) -> int:
@@ -67,6 +70,7 @@ class Session:
     loss_mark: int = 0  # index into learner.losses where the current sequence began
     skip_mark: int = 0  # learner.skipped where the current sequence began
     fd: int | None = None  # the connection's file descriptor: its monitor events name it
+    pushes: int = 0  # weights pushed since its last message (MAX_UNANSWERED_PUSHES)
 
 
 class LearnerServer:
@@ -76,9 +80,11 @@ class LearnerServer:
     ----------
     learner : the model and its buffers
     endpoint : where to bind, e.g. ``tcp://127.0.0.1:5555`` or ``ipc:///tmp/delta.sock``
-    once : exit after the last stream says bye (how ``launch.py`` runs it)
+    once : exit when no stream is left and the last one to go said bye (how ``launch.py``
+        runs it); a stream dropped for silence or a closed connection does not end it
     stream_timeout : seconds of silence after which a stream is dropped
-    checkpointer : writes checkpoints as steps are taken (:mod:`learner_proc.checkpoint`)
+    checkpointer : writes checkpoints as steps are taken and at each reset
+        (:mod:`learner_proc.checkpoint`)
     save_weights : a folder: at each ``seq_end`` the weights go to ``<seq>.weights.npz`` with
         a digest sidecar (:func:`shared.weights.save_weights`), usable with ``--weights``
     trace : called with ``(stream, seq, frame, StepReport)`` after each observed frame (what
@@ -89,7 +95,7 @@ class LearnerServer:
     """
 
     def __init__(self, learner: OnlineLearner, endpoint: str, *, once: bool = False,
-                 stream_timeout: float = 600.0, log: LOG = _stderr,
+                 stream_timeout: float = 600.0, log: LOG = stderr_log,
                  context: zmq.Context | None = None, checkpointer: Checkpointer | None = None,
                  save_weights: str | Path | None = None,
                  trace: Callable[..., None] | None = None,
@@ -118,11 +124,17 @@ class LearnerServer:
         self.errors = 0
         self.dropped_sends = 0
         self.late_messages = 0  # queued by a connection that had closed when they were read
+        self.withheld_pushes = 0  # not sent to a stream silent for MAX_UNANSWERED_PUSHES
+        self.write_failures: dict[str, int] = {}  # checkpoints, trace: failed writes (_write)
         # Most sessions, selective buffers of one stream, and triplets waiting for a batch seen.
         self.high_water = {"sessions": 0, "buffers": 0, "pending_triplets": 0}
         self._gone: OrderedDict[bytes, None] = OrderedDict()
         self._stop = False
-        self._served_any = False
+        # Whether the session that ended last ended by bye: only then does ``once`` exit. A
+        # session released by its connection closing or by silence may be a tracker about to
+        # reconnect (it closes its old connections first), and launch.py restarts no learner
+        # that exited 0.
+        self._bye_ended = False
         self._weights: tuple[int, P.Weights, list] | None = None
 
     # ---------------------------------------------------------------- loop
@@ -157,15 +169,18 @@ class LearnerServer:
             if time.monotonic() >= next_expiry:
                 self._expire_silent()
                 next_expiry = time.monotonic() + 1.0
-            if self.once and self._served_any and not self.sessions:
+            if self.once and self._bye_ended and not self.sessions:
                 break
         self.sock.disable_monitor()
         self._monitor.close(0)
         self.sock.close(0)
         self.log(f"stopped: version {self.learner.version}, {self.learner.batches} batches, "
                  f"{self.errors} refused messages, {self.dropped_sends} sends dropped, "
-                 f"{self.late_messages} late messages dropped; high water: "
-                 + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items()))
+                 f"{self.late_messages} late messages dropped, {self.withheld_pushes} "
+                 "weights pushes withheld from silent streams; high water: "
+                 + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items())
+                 + "".join(f"; {n} failed writes of {what}"
+                           for what, n in self.write_failures.items()))
 
     def _peer_events(self) -> None:
         """Release the session of every connection that closed.
@@ -245,8 +260,13 @@ class LearnerServer:
     def publish(self, stream: str = "", seq: str = "", frame: int = 0) -> None:
         parts = self._current_weights(stream, seq, frame)[1]
         for ident, s in list(self.sessions.items()):
-            if s.hello.weights:
-                self.send(ident, parts)
+            if not s.hello.weights:
+                continue
+            if s.pushes >= MAX_UNANSWERED_PUSHES:
+                self.withheld_pushes += 1
+                continue
+            s.pushes += 1
+            self.send(ident, parts)
 
     # ---------------------------------------------------------------- handling
 
@@ -266,7 +286,7 @@ class LearnerServer:
             return
         session = self.sessions.get(identity)
         if session is not None:
-            session.last_seen = time.monotonic()
+            session.last_seen, session.pushes = time.monotonic(), 0
         try:
             self._dispatch(identity, session, msg)
         except P.ProtocolError as exc:
@@ -303,7 +323,7 @@ class LearnerServer:
         elif isinstance(msg, P.GetWeights):
             self.send(identity, self.weights_parts())
         elif isinstance(msg, P.Bye):
-            self._close(identity)
+            self._close(identity, bye=True)
         else:
             raise P.ProtocolError(f"{msg.TYPE} is sent by the learner, not to it")
 
@@ -322,7 +342,6 @@ class LearnerServer:
         if len(self.sessions) >= MAX_STREAMS:
             raise P.ProtocolError(f"hello: already serving {MAX_STREAMS} streams")
         self.sessions[identity] = Session(identity, msg)
-        self._served_any = True
         self.send(identity, P.Welcome(
             stream=msg.stream, model=self.learner.arch, patch_size=self.spec.patch_size,
             norm=self.spec.norm, model_version=self.learner.version,
@@ -342,6 +361,9 @@ class LearnerServer:
             self.log(f"{s.hello.stream}/{msg.seq}: reset ignored, streams {busy} are mid-sequence")
         elif msg.reset:
             self.learner.reset()
+            if self.checkpointer:  # else a crash before the next one resumes the old training
+                self._write(self._checkpoint_what(), self.checkpointer.save, self.learner,
+                            "reset")
             self.publish(s.hello.stream, msg.seq, 0)
         s.loss_mark, s.skip_mark = len(self.learner.losses), self.learner.skipped
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=0,
@@ -366,10 +388,14 @@ class LearnerServer:
                          f"step(s) skipped ({self.learner.last_skip}), the model kept as it "
                          f"was; {self.learner.skipped} skipped in all")
             if self.trace:
-                self.trace(s.hello.stream, msg.seq, msg.frame, report)
+                self._write("the trace", self.trace, s.hello.stream, msg.seq, msg.frame, report)
             if report.trained:
-                if self.checkpointer:  # before the ack: acked versions are on disk by then
-                    self.checkpointer.after_steps(self.learner)
+                # Before the ack: a due checkpoint holds the version it names. Only every K-th
+                # step is written, so a restart may resume up to K - 1 steps before the last
+                # acked version (the tracker tells the weights by digest, PROTOCOL.md §6).
+                if self.checkpointer:
+                    self._write(self._checkpoint_what(), self.checkpointer.after_steps,
+                                self.learner)
                 self.publish(s.hello.stream, msg.seq, msg.frame)
         self._note_high_water(s, msg.frame)
         self.send(identity, P.Ack(stream=s.hello.stream, seq=msg.seq, frame=msg.frame,
@@ -408,6 +434,22 @@ class LearnerServer:
         self.log(f"{s.hello.stream}/{seq}: weights of version {self.learner.version} saved to "
                  f"{path} (digest {digest[:16]})")
 
+    def _checkpoint_what(self) -> str:
+        return f"a checkpoint in {self.checkpointer.folder}"
+
+    def _write(self, what: str, write: Callable[..., object], *args: object) -> None:
+        """``write(*args)``, a write to disk after a step was taken; an OSError there (a full
+        disk, EIO, a folder made read-only) must not turn this ack and every later one into an
+        ``internal`` error: the first failure of ``what`` is logged, later ones are counted
+        (in the log line at the end) and the stream goes on."""
+        try:
+            write(*args)
+        except OSError as exc:
+            failed = self.write_failures[what] = self.write_failures.get(what, 0) + 1
+            if failed == 1:
+                self.log(f"could not write {what}: {exc}; going on without it (later "
+                         "failures are counted, not logged)")
+
     def _note_high_water(self, s: Session, frame: int) -> None:
         buffers = len(self.learner.stream(s.hello.stream).buffers)
         for key, value in (("sessions", len(self.sessions)), ("buffers", buffers),
@@ -418,8 +460,9 @@ class LearnerServer:
                      f"{buffers} buffers, {len(self.learner.pending)} triplets pending, "
                      f"{len(self.sessions)} streams")
 
-    def _close(self, identity: bytes) -> None:
+    def _close(self, identity: bytes, bye: bool = False) -> None:
         s = self.sessions.pop(identity, None)
         if s is not None:
+            self._bye_ended = bye
             self.learner.drop_stream(s.hello.stream)
             self.log(f"stream {s.hello.stream!r} closed")

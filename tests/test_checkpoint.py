@@ -1,6 +1,7 @@
 """Learner checkpoints (round trip, damaged and foreign files refused, atomicity), non-finite
 steps skipped, and saved weights loadable with ``--weights`` and checked against their sidecar."""
 
+import contextlib
 import json
 
 import numpy as np
@@ -138,6 +139,71 @@ def test_other_model_or_garbage_manifest_refused(pretrained, tmp_path):
         C.read_checkpoint(path, learner)
 
 
+def _older_and_newer(pretrained, tmp_path):
+    """Two checkpoints; returns the older's manifest and version, the newer's manifest."""
+    learner = trained(pretrained, n_frames=3)
+    older = C.write_checkpoint(tmp_path, learner, "test")
+    version = learner.version
+    for f, p in enumerate(frames(2, 2, seed=1), start=20):
+        learner.observe("s", f, p)
+    return older, version, C.write_checkpoint(tmp_path, learner, "test")
+
+
+def _resumes_the_older(pretrained, tmp_path, older, version, names: str) -> str:
+    logs: list[str] = []
+    fresh = OnlineLearner("alexnet3", pretrained, CONFIG)
+    assert C.resume(tmp_path, fresh, log=logs.append) == older
+    assert fresh.version == version and "refused" in logs[0] and names in logs[0], logs
+    return logs[0]
+
+
+def test_manifest_without_a_model_is_refused_and_the_older_one_loaded(pretrained, tmp_path):
+    older, version, newer = _older_and_newer(pretrained, tmp_path)
+    meta = json.loads(newer.read_text())
+    del meta["model"]
+    newer.write_text(json.dumps(meta))
+    line = _resumes_the_older(pretrained, tmp_path, older, version, str(newer))
+    assert "unreadable manifest (KeyError: 'model')" in line
+
+
+def test_unreadable_data_file_is_refused_and_the_older_one_loaded(pretrained, tmp_path,
+                                                                 monkeypatch):
+    older, version, newer = _older_and_newer(pretrained, tmp_path)
+    data = newer.with_suffix(".npz")
+    real = C.file_sha256
+
+    def no_permission(path):
+        if path == data:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+
+    monkeypatch.setattr(C, "file_sha256", no_permission)  # root reads any file: a stand-in
+    line = _resumes_the_older(pretrained, tmp_path, older, version, str(data))
+    assert "Permission denied" in line
+
+
+def test_npz_member_that_is_not_an_array_is_refused(pretrained, tmp_path):
+    import io
+    import zipfile
+
+    older, version, newer = _older_and_newer(pretrained, tmp_path)
+    data = newer.with_suffix(".npz")
+    with np.load(data) as z:
+        arrays = {k: z[k] for k in z.files}
+    with zipfile.ZipFile(data, "w") as zf:
+        for k, v in arrays.items():
+            if k == "model:0.bias":  # not in .npy format: np.load hands its raw bytes back
+                zf.writestr(k, v.tobytes())
+                continue
+            buf = io.BytesIO()
+            np.save(buf, v)
+            zf.writestr(f"{k}.npy", buf.getvalue())
+    meta = json.loads(newer.read_text())
+    newer.write_text(json.dumps({**meta, "sha256": C.file_sha256(data)}))
+    line = _resumes_the_older(pretrained, tmp_path, older, version, str(data))
+    assert "'model:0.bias' is not an array" in line
+
+
 def test_leftover_tmp_and_manifestless_data_are_ignored(pretrained, tmp_path):
     learner = trained(pretrained, n_frames=3)
     good = C.write_checkpoint(tmp_path, learner, "test")
@@ -164,6 +230,24 @@ def test_checkpointer_every_k_steps_keeps_the_newest(pretrained, tmp_path):
     assert versions == [8, 6, 4]  # KEEP = 3
     assert len(list(tmp_path.glob("*.npz"))) == 3
     assert ck.save(learner, "exit") is None  # the newest already holds this version
+
+
+def test_a_failed_write_is_tried_again_k_steps_later(pretrained, tmp_path, monkeypatch):
+    learner = OnlineLearner("alexnet3", pretrained, CONFIG)
+    ck = C.Checkpointer(tmp_path, every=2, log=print)
+    ck.start(learner)
+    tries = []
+
+    def full_disk(folder, lr, reason):
+        tries.append(lr.batches)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(C, "write_checkpoint", full_disk)
+    for f, p in enumerate(frames(7, 2), start=1):  # a step a frame from frame 2
+        if learner.observe("s", f, p).trained:
+            with contextlib.suppress(OSError):  # the server logs it and goes on
+                ck.after_steps(learner)
+    assert learner.batches == 6 and tries == [2, 4, 6] and ck.written == 0
 
 
 # ------------------------------------------------------------------ non-finite steps
@@ -253,3 +337,34 @@ def test_saved_weights_load_with_their_digest_checked(pretrained, tmp_path):
         load_pretrained("alexnet3", path, log=print)
     sidecar_path(path).unlink()  # without a sidecar: the names and shapes are still checked
     assert state_digest(load_pretrained("alexnet3", path, log=print)) == state_digest(state)
+
+
+# ------------------------------------------------------------------ served: seq_start reset
+
+
+def test_a_reset_is_checkpointed_before_its_ack(tmp_path):
+    from test_server_replies import Server, empty_frame
+
+    from shared import protocol as P
+
+    srv = Server(CONFIG, checkpointer=C.Checkpointer(tmp_path, every=1, log=print))
+    try:
+        lr = srv.learner
+        pretrained = state_digest(lr.state())
+        for f, p in enumerate(frames(3, 2), start=1):  # the previous sequence's training
+            lr.observe("earlier", f, p)
+        srv.server.checkpointer.after_steps(lr)
+        trained_state = lr.state()
+        assert lr.batches >= 1 and state_digest(trained_state) != pretrained
+        sock, name = srv.session()
+        ack = srv.ask(sock, P.encode(P.SeqStart(stream=name, seq="second", reset=True)))
+        assert isinstance(ack, P.Ack) and ack.model_version == lr.version
+        # A learner that dies now (before the sequence's first checkpoint) resumes the reset.
+        newest = C.manifests(tmp_path)[0]
+        assert json.loads(newest.read_text())["version"] == ack.model_version
+        fresh = OnlineLearner("alexnet3", trained_state, CONFIG)
+        assert C.resume(tmp_path, fresh, log=print) == newest
+        assert state_digest(fresh.state()) == pretrained and not fresh.optimizer.state
+        assert isinstance(srv.ask(sock, empty_frame(name, "second", 1)), P.Ack)
+    finally:
+        srv.close()

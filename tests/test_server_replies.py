@@ -6,6 +6,7 @@ weights (these tests are about replies, not learning), so nothing is downloaded 
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import inspect
 import re
@@ -13,6 +14,7 @@ import shutil
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +29,7 @@ from learner_proc.learner import OnlineLearner
 from learner_proc.server import LearnerServer
 from shared import protocol as P
 from shared.archs import arch_spec
+from shared.config import LearnerConfig
 from shared.digest import state_digest
 from shared.models import build_model, describe, model_state
 
@@ -39,14 +42,18 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "external_tracker.p
 
 
 class Server:
-    def __init__(self) -> None:
+    """``config``: the learner's (default: the paper's); ``options``: more of
+    :class:`LearnerServer`'s keyword arguments."""
+
+    def __init__(self, config: LearnerConfig | None = None, **options: Any) -> None:
         torch.manual_seed(0)
-        self.learner = OnlineLearner(ARCH, model_state(build_model(ARCH)))
+        self.learner = OnlineLearner(ARCH, model_state(build_model(ARCH)), config)
         self.dir = tempfile.mkdtemp(prefix="dsr-")
         self.ctx = zmq.Context()
         self.log: list[str] = []
         self.server = LearnerServer(self.learner, f"ipc://{self.dir}/learner.sock",
-                                    log=self.log.append, context=self.ctx, stream_timeout=3600)
+                                    log=self.log.append, context=self.ctx,
+                                    **{"stream_timeout": 3600, **options})
         self.thread = threading.Thread(target=self.server.serve, daemon=True)
         self.thread.start()
         self.names = (f"s{i}" for i in range(10**6))
@@ -302,3 +309,141 @@ def test_example_does_not_act_on_a_header_with_a_repeated_key():
     ack = P.encode(P.Ack(stream="s", seq="q", frame=1, model_version=2))
     with pytest.raises(ext.LearnerError, match="twice"):
         client._take(with_pair(ack, b"\xa5frame", b"\x05"))
+
+
+# ------------------------------------------------------- a disk that fails after a step (§3)
+
+
+def learning_frames(n: int, objects: int = 2):
+    """Frames whose buffers fill at once: with buffers of 2 and batches of 2, a step a frame
+    from frame 2 (test_learner.frames)."""
+    from test_learner import frames
+    return frames(n, objects)
+
+
+def test_a_failing_checkpoint_or_trace_write_still_acks_and_pushes(monkeypatch, tmp_path):
+    import errno
+    import os
+
+    import learner_proc.checkpoint as C
+    from learner_proc.__main__ import _trace_writer
+
+    def full_disk(folder, learner, reason):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder / "ckpt.npz"))
+
+    monkeypatch.setattr(C, "write_checkpoint", full_disk)
+    trace = open("/dev/full", "w")  # every flush fails with ENOSPC  # noqa: SIM115
+    srv = Server(LearnerConfig(buffer_length=2, batch_size=2),
+                 checkpointer=C.Checkpointer(tmp_path, every=1, log=print),
+                 trace=_trace_writer(trace))
+    try:
+        sock, name = srv.dealer(), "disk"
+        hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=True)
+        assert isinstance(srv.ask(sock, P.encode(hello)), P.Welcome)
+        assert isinstance(srv.ask(sock, P.encode(P.SeqStart(stream=name, seq="q",
+                                                             reset=False))), P.Ack)
+        pushed = []
+        for f, patches in enumerate(learning_frames(4), start=1):
+            sock.send_multipart(P.encode(P.Frame(stream=name, seq="q", frame=f,
+                                                 boxes=np.ones((2, 4)), patches=patches)))
+            reply = srv.recv(sock)
+            while isinstance(reply, P.Weights):
+                pushed.append(reply.version)
+                reply = srv.recv(sock)
+            assert isinstance(reply, P.Ack) and reply.frame == f, reply
+        assert srv.learner.batches >= 2 and pushed and pushed[-1] == srv.learner.version
+        assert srv.server.errors == 0
+        failed = [line for line in srv.log if line.startswith("could not write")]
+        assert len(failed) == 2, failed  # each once, naming the file
+        assert any(f"a checkpoint in {tmp_path}" in line and "No space left" in line
+                   for line in failed)
+        assert any("the trace" in line and "/dev/full" in line for line in failed)
+        assert srv.server.write_failures == {f"a checkpoint in {tmp_path}": 3,
+                                             "the trace": 4}
+    finally:
+        srv.close()
+        with contextlib.suppress(OSError):  # what it still holds cannot be written either
+            trace.close()
+
+
+# ----------------------------------------------- §6: pushes to a stream that says nothing
+
+
+def hello_weights(srv: Server, name: str) -> zmq.Socket:
+    sock = srv.dealer()
+    hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=True)
+    assert isinstance(srv.ask(sock, P.encode(hello)), P.Welcome)
+    return sock
+
+
+def train_frames(srv: Server, sock: zmq.Socket, name: str, frames, start: int) -> list[int]:
+    """Send ``frames`` as frames ``start``, ``start + 1``, ...; the versions pushed before
+    their acks."""
+    pushed = []
+    for f, patches in enumerate(frames, start=start):
+        sock.send_multipart(P.encode(P.Frame(stream=name, seq="q", frame=f,
+                                             boxes=np.ones((len(patches), 4)), patches=patches)))
+        while isinstance(reply := srv.recv(sock), P.Weights):
+            pushed.append(reply.version)
+        assert isinstance(reply, P.Ack) and reply.frame == f, reply
+    return pushed
+
+
+def weights_waiting(sock: zmq.Socket) -> list[int]:
+    got = []
+    while sock.poll(QUIET_MS, zmq.POLLIN):
+        msg = P.decode(sock.recv_multipart())
+        assert isinstance(msg, P.Weights), msg
+        got.append(msg.version)
+    return got
+
+
+def test_a_silent_stream_is_pushed_a_bounded_number_of_versions():
+    srv = Server(LearnerConfig(buffer_length=2, batch_size=2))
+    try:
+        quiet = hello_weights(srv, "quiet")  # connected, then silent: a stalled tracker
+        busy = hello_weights(srv, "busy")
+        busy.send_multipart(P.encode(P.SeqStart(stream="busy", seq="q", reset=False)))
+        assert isinstance(srv.recv(busy), P.Ack)
+        frames = list(learning_frames(12))
+        pushed = train_frames(srv, busy, "busy", frames[:8], 1)  # a step a frame from 2
+        assert pushed == list(range(1, 8))  # the stream that talks gets every version
+        limit = server_module.MAX_UNANSWERED_PUSHES
+        assert weights_waiting(quiet) == pushed[:limit]
+        assert srv.server.withheld_pushes == len(pushed) - limit
+        # It speaks again: it catches up (get_weights, PROTOCOL §6), and pushes resume.
+        now = srv.ask(quiet, P.encode(P.GetWeights(stream="quiet")))
+        assert isinstance(now, P.Weights) and now.version == srv.learner.version
+        more = train_frames(srv, busy, "busy", frames[8:], 9)
+        assert len(more) == 4 and weights_waiting(quiet) == more[:limit]
+    finally:
+        srv.close()
+
+
+# ---------------------------------------------------------------- §4: --once ends on bye
+
+
+def test_once_ends_on_the_last_bye_not_on_a_closed_connection_or_silence():
+    srv = Server(once=True, stream_timeout=0.5)
+    try:
+        lost, name = srv.session(seq="q")
+        lost.close(0)  # its tracker reconnects: the old connection goes first
+        deadline = time.monotonic() + 10
+        while srv.server.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not srv.server.sessions and "its connection closed" in " ".join(srv.log)
+        quiet, _ = srv.session()  # and one that goes silent past the stream timeout
+        deadline = time.monotonic() + 10
+        while srv.server.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not srv.server.sessions and any("silent for" in line for line in srv.log)
+        time.sleep(0.5)
+        assert srv.thread.is_alive() and not quiet.closed  # still serving a new connection
+        back = srv.dealer()
+        hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=False)
+        assert isinstance(srv.ask(back, P.encode(hello)), P.Welcome)
+        back.send_multipart(P.encode(P.Bye(stream=name)))
+        srv.thread.join(10)
+        assert not srv.thread.is_alive() and srv.log[-1].startswith("stopped:")
+    finally:
+        srv.close()
