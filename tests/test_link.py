@@ -136,3 +136,35 @@ def test_async_link_never_waits_on_an_absent_learner(tmp_path, monkeypatch):
     assert link.stats.dropped > 0 and link.stats.sent + link.stats.dropped == 40
     link.close()
     ctx.term()
+
+
+def test_a_late_seq_done_is_not_the_next_sequences_summary(tmp_path, monkeypatch):
+    import tracker_proc.link as link_module
+
+    monkeypatch.setattr(link_module, "HANDSHAKE_WAIT", 0.1)
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/late.sock"
+    router = ctx.socket(zmq.ROUTER)
+    router.bind(endpoint)
+    link = LearnerLink(endpoint, HELLO, mode="async", context=ctx)
+    link.connect()  # no welcome: async goes on
+    link.start_sequence("s1")
+    assert link.end_sequence(3, wait=0.1) is None  # the summary of s1 is late
+    ident = None
+    while True:  # the learner takes in hello, seq_start and seq_end of s1
+        ident, *parts = router.recv_multipart()
+        if isinstance(P.decode(parts), P.SeqEnd):
+            break
+    link.start_sequence("s2")
+
+    def done(seq, frames):
+        return P.SeqDone(stream="t", seq=seq, frames=frames, triplets=0, batches=1,
+                         model_version=0)
+
+    router.send_multipart([ident, *P.encode(done("s1", 3))])  # s1's, after s2 began
+    router.send_multipart([ident, *P.encode(done("s2", 5))])
+    summary = link.end_sequence(5, wait=5)
+    assert summary is not None and (summary.seq, summary.frames) == ("s2", 5)
+    link.close()
+    router.close(0)
+    ctx.term()

@@ -395,7 +395,9 @@ class LearnerLink:
                 for f in [f for f in self._unacked if f <= msg.frame]:
                     del self._unacked[f]
         elif isinstance(msg, P.SeqDone):
-            self._done = msg
+            # A late summary of an earlier sequence (async waits only briefly) is not this one's.
+            if msg.seq == self.seq:
+                self._done = msg
         elif isinstance(msg, P.Welcome):
             self.welcome = msg
         elif isinstance(msg, P.Error):
