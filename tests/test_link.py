@@ -168,3 +168,30 @@ def test_a_late_seq_done_is_not_the_next_sequences_summary(tmp_path, monkeypatch
     link.close()
     router.close(0)
     ctx.term()
+
+
+def test_async_link_keeps_no_table_of_every_ack(tmp_path):
+    import time
+
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/acks.sock"
+    fake = FakeLearner(ctx, endpoint)
+    fake.start()
+    link = LearnerLink(endpoint, HELLO, mode="async", timeout=10, context=ctx)
+    link.connect()
+    link.start_sequence("s")
+    empty = np.zeros((0, 4, 4, 3), np.uint8)
+    last_sent = 0
+    for frame in range(1, 301):
+        if link.send_frame(frame, np.zeros((0, 4)), empty):
+            last_sent = frame
+        if (w := link.weights_due(frame)) is not None:
+            link.applied(w.version)
+        time.sleep(0.001)
+    assert last_sent > 100
+    link._wait(lambda: link._last_ack >= last_sent, "the last ack")
+    link.weights_due(300)
+    assert len(link._acks) <= 1  # a camera's endless sequence stays bounded
+    link.close()
+    fake.join(5)
+    ctx.term()

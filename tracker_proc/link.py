@@ -176,8 +176,12 @@ class AsyncPolicy:
         return _Wait(2.0 if wait is None else wait, required=False)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
-        """The newest weights received since the last call, or None."""
+        """The newest weights received since the last call, or None. Acknowledgements are not
+        waited for here: all but the newest are let go, or an endless stream (a camera) would
+        keep one per frame."""
         link._drain()  # _receive keeps only the newest weights (newest_weights_only)
+        for f in [f for f in link._acks if f < link._last_ack]:
+            del link._acks[f]
         return link._weights.pop(max(link._weights)) if link._weights else None
 
 
