@@ -7,6 +7,7 @@ folder of the test's, so that its private socket folder can be watched.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -90,3 +91,71 @@ def test_a_second_ctrl_c_stops_at_once(seq_dir, tmp_path):
     time.sleep(0.5)  # the killed children, reparented, are reaped
     assert not [k for k in kids if alive(k)]
     assert not list(tmp.glob("delta-*")) and not list(tmp.rglob("*.sock"))
+
+
+def test_a_tracker_stopped_while_waiting_for_seq_done_keeps_its_results(tmp_path):
+    """A learner that never answers seq_end: the tracker, stopped (SIGTERM) during that wait,
+    has already written the sequence's results."""
+    import threading
+
+    import numpy as np
+    import zmq
+
+    from shared import protocol as P
+    from shared.weights import expected_shapes, save_npz
+
+    seq = make_sequence(tmp_path / "data", name="WAIT", num_frames=20, num_objects=3,
+                        width=160, height=120, seed=4, det_miss_rate=0.0,
+                        false_positive_rate=0.0)
+    rng = np.random.default_rng(0)
+    weights = tmp_path / "w.npz"
+    save_npz(weights, {k: (0.05 * rng.standard_normal(s)).astype(np.float32)
+                       for k, s in expected_shapes("alexnet3").items()})
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/l.sock"
+    router = ctx.socket(zmq.ROUTER)
+    router.bind(endpoint)
+    ended = threading.Event()
+
+    def learner() -> None:  # welcome, acks of the pretrained version, no seq_done
+        while router.poll(120_000):
+            ident, *parts = router.recv_multipart()
+            msg = P.decode(parts)
+            if isinstance(msg, P.Hello):
+                reply = P.Welcome(stream=msg.stream, model=msg.model, patch_size=msg.patch_size,
+                                  norm=msg.norm, model_version=0, digest="", batch_size=20,
+                                  buffer_length=19)
+            elif isinstance(msg, (P.SeqStart, P.Frame)):
+                reply = P.Ack(stream=msg.stream, seq=msg.seq,
+                              frame=getattr(msg, "frame", 0), model_version=0)
+            else:  # seq_end: never answered
+                ended.set()
+                return
+            router.send_multipart([ident, *P.encode(reply)])
+
+    thread = threading.Thread(target=learner, daemon=True)
+    thread.start()
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tracker_proc", "--seq", str(seq), "--out", str(out),
+         "--endpoint", endpoint, "--weights", str(weights), "--threads", "1",
+         "--precision", "fp32", "--device", "cpu", "--learner-timeout", "120"],
+        cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        assert ended.wait(180), "the tracker never ended its sequence"
+        time.sleep(0.5)  # inside the wait for seq_done
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    rows = (out / "WAIT.txt").read_text().splitlines()
+    assert rows and max(int(r.split(",")[0]) for r in rows) <= 20
+    assert not (out / "WAIT.partial.txt").exists()
+    assert json.loads((out / "WAIT.run.json").read_text())["frames"] == 20
+    assert "stopped while waiting for the learner's summary" in err
+    thread.join(5)
+    router.close(0)
+    ctx.term()

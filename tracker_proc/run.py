@@ -96,7 +96,9 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
 
     If a frame cannot be read, or the run is interrupted (SIGTERM, Ctrl-C) before the results are
     written, the rows tracked so far go to ``<name>.partial.txt`` before the exception
-    propagates, so no finished work is lost. A source whose ``read_frame`` returns None
+    propagates, so no finished work is lost. The results are written before the wait for the
+    learner's summary; a run stopped during that wait keeps them (and a ``run.json`` without
+    the summary). A source whose ``read_frame`` returns None
     has ended (a video); a live one (``seq.live``, a camera) also ends on Ctrl-C, with its
     results written as for any other end.
 
@@ -199,11 +201,26 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     # The tracker's own throughput: the learner's summary may take a moment more.
     report.seconds = time.perf_counter() - start
     report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
+    timing = watch.summary()
+    report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
+    # The results before the wait for the learner's summary (up to --learner-timeout): a second
+    # Ctrl-C, a SIGTERM or a kill during that wait must not cost what was tracked.
+    rows = tracker.results()
+    report.tracks = len({r[1] for r in rows})
+    result_path = out_dir / f"{seq.name}.txt"
+    write_results(result_path, rows)
+    report.results = str(result_path)
+    if seq.gt_path is not None:
+        gt = read_mot_file(seq.gt_path)
+        # A run cut short by --max-frames is scored on the frames it saw.
+        report.metrics = evaluate(gt[gt[:, 0] <= report.frames], read_mot_file(result_path))
+        (out_dir / f"{seq.name}.metrics.json").write_text(json.dumps(report.metrics, indent=2)
+                                                          + "\n")
+    interrupted: BaseException | None = None
     try:
         done = link.end_sequence(report.frames) if link else None
-    except BaseException as exc:  # interrupted while waiting for the summary
-        _failed(out_dir, seq, tracker, sinks, report.frames, exc)
-        raise
+    except BaseException as exc:  # interrupted, or no summary in time: run.json goes without
+        done, interrupted = None, exc
     if link:
         report.learner = asdict(done) if done else None
         report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
@@ -219,20 +236,15 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             report.learner_lost, report.learning_stopped_at = lost[0]["why"], lost[0]["frame"]
         if resumed:
             report.learning_resumed_at = resumed[0]["frame"]
-    timing = watch.summary()
-    report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
-    rows = tracker.results()
-    report.tracks = len({r[1] for r in rows})
-    result_path = out_dir / f"{seq.name}.txt"
-    write_results(result_path, rows)
-    report.results = str(result_path)
-    if seq.gt_path is not None:
-        gt = read_mot_file(seq.gt_path)
-        # A run cut short by --max-frames is scored on the frames it saw.
-        report.metrics = evaluate(gt[gt[:, 0] <= report.frames], read_mot_file(result_path))
-        (out_dir / f"{seq.name}.metrics.json").write_text(json.dumps(report.metrics, indent=2)
-                                                          + "\n")
     (out_dir / f"{seq.name}.run.json").write_text(json.dumps(asdict(report), indent=2) + "\n")
+    if interrupted is not None:
+        _warn(f"{seq.name}: stopped while waiting for the learner's summary; the results of "
+              f"its {report.frames} frames are in {result_path} (run.json has no learner "
+              "summary)")
+        for sink in sinks:
+            with contextlib.suppress(Exception):  # the run's own error is the one to report
+                sink.close(None)
+        raise interrupted
     for sink in sinks:
         sink.close(report)
     return report
