@@ -221,6 +221,11 @@ CASES: dict[str, Case] = {
                                partial=True),
     "seqinfo not a number": Case(_seqinfo("seqLength", "twenty"), 2,
                                  r"{seq}/seqinfo.ini: invalid literal for int"),
+    # gt/gt.txt: parsed when the sequence is loaded
+    "gt malformed": Case(
+        lambda s: (s / "gt" / "gt.txt").write_text((s / "gt" / "gt.txt").read_text()
+                                                   + "7,2,oops,1,1,1,1,1,1\n"), 2,
+        r"{seq}/gt/gt.txt:\d+: not a number in"),
     # --weights
     "weights corrupt": Case(None, 2, r"--weights {weights}: not a readable .npz",
                             weights="garbage.npz"),
@@ -275,3 +280,30 @@ def test_bad_input(name, assets, clean_run, tmp_path):
         assert set(rows) <= set(rows_of(clean_run / f"{NAME}.txt"))  # as the clean run tracked
     else:  # refused before the first frame
         assert not partial.exists()
+
+
+def test_a_scoring_failure_keeps_run_json_and_closes_the_sinks(assets, tmp_path, monkeypatch):
+    import tracker_proc.run as run
+    from tracker_proc.describer import HotSwapDescriber
+    from tracker_proc.motio import load_sequence
+
+    def broken(gt, res):
+        raise ValueError("scoring broke")
+
+    monkeypatch.setattr(run, "evaluate", broken)
+    closed = []
+
+    class Sink:
+        def on_frame(self, view):
+            pass
+
+        def close(self, report):
+            closed.append(report)
+
+    report = run.track_sequence(load_sequence(assets["seq"]),
+                                HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path,
+                                progress=False, sinks=[Sink()])
+    saved = json.loads((tmp_path / f"{NAME}.run.json").read_text())
+    assert saved["frames"] == FRAMES and saved["metrics"] is None
+    assert saved["metrics_error"] == "ValueError: scoring broke"
+    assert closed == [report] and (tmp_path / f"{NAME}.txt").exists()

@@ -217,3 +217,21 @@ def test_launch_passes_the_video_flags_on(synth, tmp_path):
         launch.parse_args(["--video", str(video), str(video), "--det", det])
     with pytest.raises(SystemExit):
         launch.parse_args(["--video", str(tmp_path / "missing.mp4")])
+
+
+def _video_args(video, **kw):
+    import argparse
+
+    return argparse.Namespace(**{"video": [str(video)], "camera": None, "det": None, "gt": None,
+                                 "detector": "motion", "min_person": None,
+                                 "detector_weights": None, **kw})
+
+
+def test_a_malformed_gt_of_a_video_stops_before_tracking(synth, tmp_path):
+    from tracker_proc.video import open_videos
+
+    _, video = synth
+    gt = tmp_path / "gt.txt"
+    gt.write_text("1,1,10,10,20,40,1,1,1\n2,1,10,oops,20,40,1,1,1\n")
+    with pytest.raises(MotFormatError, match=rf"{gt}:2: not a number"):
+        open_videos(_video_args(video, gt=str(gt)))

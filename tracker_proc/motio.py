@@ -124,6 +124,9 @@ class Sequence:
         Frame number (1-based) to an ``(N, 5)`` array of ``x, y, w, h, score``.
     gt_path : Path or None
         ``gt/gt.txt`` when present.
+    gt : np.ndarray or None
+        Its rows (:func:`read_mot_file`), parsed when the sequence is loaded, so that a malformed
+        line stops the run before tracking.
     skipped : dict[str, int]
         ``det.txt`` rows left out, by reason (``invalid_boxes``: zero or negative width or
         height; ``rows_beyond_end``: a frame after the last image).
@@ -137,6 +140,7 @@ class Sequence:
     gt_path: Path | None = None
     skipped: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    gt: np.ndarray | None = field(default=None, repr=False)
     _size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) of frame 1
 
     @property
@@ -291,7 +295,8 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
 
     Frame count and image extension come from ``seqinfo.ini`` when present, else from the image
     folder's listing. Every frame must have its image (a missing one is an error naming it, before
-    any frame is tracked); ``det.txt`` rows that no frame can use are skipped and counted in
+    any frame is tracked), and so must every line of ``gt/gt.txt``; ``det.txt`` rows that no
+    frame can use are skipped and counted in
     :attr:`Sequence.skipped` (:func:`_vet_detections`).
     """
     root = Path(root)
@@ -320,5 +325,7 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
         rows = _vet_detections(det_path, rows, lines, info.length, skipped, notes)
     detections = detections_by_frame(rows)
     gt = root / "gt" / "gt.txt"
-    return Sequence(root=root, info=info, detections=detections,
-                    gt_path=gt if gt.is_file() else None, skipped=skipped, notes=notes)
+    gt_path = gt if gt.is_file() else None
+    return Sequence(root=root, info=info, detections=detections, gt_path=gt_path,
+                    skipped=skipped, notes=notes,
+                    gt=read_mot_file(gt_path) if gt_path else None)

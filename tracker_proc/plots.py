@@ -200,7 +200,7 @@ class PlotSink:
         path = self.out_dir / f"{self.seq}.learning.png"
         learning_figure(rep, self.costs, read_trace(self.trace, self.seq, self.stream), path)
         self.written = [path]
-        if self.gt_path is not None and rep.get("results"):
+        if self.gt_path is not None and rep.get("results") and not rep.get("metrics_error"):
             path = self.out_dir / f"{self.seq}.metrics.png"
             metrics_figure(rep, self.gt_path, Path(rep["results"]), path)
             self.written.append(path)

@@ -69,6 +69,7 @@ class SequenceReport:
     swap_delay_ms: list[float] = field(default_factory=list)
     wire_bytes: int = 0
     metrics: dict | None = None
+    metrics_error: str = ""  # why scoring against the ground truth failed, if it did
     results: str = ""
 
 
@@ -211,11 +212,19 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     write_results(result_path, rows)
     report.results = str(result_path)
     if seq.gt_path is not None:
-        gt = read_mot_file(seq.gt_path)
-        # A run cut short by --max-frames is scored on the frames it saw.
-        report.metrics = evaluate(gt[gt[:, 0] <= report.frames], read_mot_file(result_path))
-        (out_dir / f"{seq.name}.metrics.json").write_text(json.dumps(report.metrics, indent=2)
-                                                          + "\n")
+        # Parsed when the sequence was loaded (a malformed line stopped it before tracking).
+        gt = getattr(seq, "gt", None)
+        try:
+            gt = read_mot_file(seq.gt_path) if gt is None else gt
+            # A run cut short by --max-frames is scored on the frames it saw.
+            report.metrics = evaluate(gt[gt[:, 0] <= report.frames], read_mot_file(result_path))
+        except Exception as exc:  # scoring must not cost run.json or the plots
+            report.metrics_error = f"{type(exc).__name__}: {exc}"
+            _warn(f"{seq.name}: could not score against {seq.gt_path}: {report.metrics_error}; "
+                  f"run.json has no metrics")
+        else:
+            (out_dir / f"{seq.name}.metrics.json").write_text(
+                json.dumps(report.metrics, indent=2) + "\n")
     interrupted: BaseException | None = None
     try:
         done = link.end_sequence(report.frames) if link else None

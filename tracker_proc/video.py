@@ -37,6 +37,7 @@ class VideoSequence:
     detections : frame -> ``(N, 5)`` rows (from a ``--det`` file), or None to run ``detector``
     detector : called on every frame's RGB image when ``detections`` is None
     gt_path : ground truth in MOT format, if any
+    gt : its rows (:func:`~tracker_proc.motio.read_mot_file`); default: read from ``gt_path``
     name : default: the file's stem, or ``camera<N>``
 
     Attributes
@@ -47,7 +48,7 @@ class VideoSequence:
 
     def __init__(self, source: str | int, detections: dict[int, np.ndarray] | None = None,
                  detector: Detector | None = None, gt_path: Path | None = None,
-                 name: str | None = None) -> None:
+                 name: str | None = None, gt: np.ndarray | None = None) -> None:
         if detections is None and detector is None:
             raise ValueError("a video needs detections or a detector")
         self.source = source
@@ -70,6 +71,7 @@ class VideoSequence:
         self.detector = detector
         self.detects = detections is None
         self.gt_path = gt_path
+        self.gt = gt if gt is not None or gt_path is None else read_mot_file(gt_path)
         self._next = 1
         self._image: np.ndarray | None = None
 
@@ -173,7 +175,8 @@ def open_videos(args: argparse.Namespace, device: str = "cpu",
     from tracker_proc.detector import make_detector
 
     dets = detections_by_frame(read_mot_file(args.det)) if args.det else None
-    gt = Path(args.gt) if args.gt else None
+    gt_path = Path(args.gt) if args.gt else None
+    gt = read_mot_file(gt_path) if gt_path else None  # a malformed line stops before tracking
     sources: list[str | int] = [*(args.video or [])]
     if args.camera is not None:
         sources.append(args.camera)
@@ -182,7 +185,7 @@ def open_videos(args: argparse.Namespace, device: str = "cpu",
         def open_one() -> VideoSequence:
             detector = None if dets is not None else make_detector(
                 args.detector, args.min_person, device, args.detector_weights, log=log)
-            return VideoSequence(src, dets, detector, gt)
+            return VideoSequence(src, dets, detector, gt_path, gt=gt)
         return open_one
 
     return [opener(s) for s in sources]
