@@ -226,6 +226,11 @@ CASES: dict[str, Case] = {
         lambda s: (s / "gt" / "gt.txt").write_text((s / "gt" / "gt.txt").read_text()
                                                    + "7,2,oops,1,1,1,1,1,1\n"), 2,
         r"{seq}/gt/gt.txt:\d+: not a number in"),
+    "seqinfo frameRate 0": Case(_seqinfo("frameRate", "0"), 2,
+                                r"{seq}/seqinfo.ini:\d+: frameRate=0 is not a number of frames "
+                                r"per second above 0"),
+    "seqinfo frameRate NaN": Case(_seqinfo("frameRate", "nan"), 2,
+                                  r"{seq}/seqinfo.ini:\d+: frameRate=nan is not a number"),
     # --weights
     "weights corrupt": Case(None, 2, r"--weights {weights}: not a readable .npz",
                             weights="garbage.npz"),

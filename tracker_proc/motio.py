@@ -8,6 +8,7 @@ Every parse error names the file and line at fault.
 from __future__ import annotations
 
 import configparser
+import math
 import os
 from collections.abc import Iterable
 from collections.abc import Sequence as Seq
@@ -209,7 +210,7 @@ def _read_seqinfo(root: Path) -> SequenceInfo | None:
         return SequenceInfo(
             name=sec.get("name", root.name),
             im_dir=sec.get("imDir", "img1"),
-            frame_rate=float(sec.get("frameRate", "30")),
+            frame_rate=_frame_rate(path, sec.get("frameRate", "30")),
             length=int(sec.get("seqLength", "0")),
             width=int(sec.get("imWidth", "0")),
             height=int(sec.get("imHeight", "0")),
@@ -217,6 +218,22 @@ def _read_seqinfo(root: Path) -> SequenceInfo | None:
         )
     except (configparser.Error, KeyError, ValueError) as exc:
         raise MotFormatError(f"{path}: {exc}") from exc
+
+
+def _frame_rate(path: Path, raw: str) -> float:
+    """``seqinfo.ini``'s ``frameRate``: a finite number > 0 (the hybrid tracker divides by it,
+    the annotated video is written at it), else :class:`MotFormatError` naming its line."""
+    try:
+        rate = float(raw)
+    except ValueError:
+        rate = math.nan
+    if not (math.isfinite(rate) and rate > 0):
+        lines = path.read_text(errors="replace").splitlines()
+        lineno = next((n for n, line in enumerate(lines, start=1)
+                       if line.split("=")[0].strip().lower() == "framerate"), 0)
+        raise MotFormatError(f"{path}:{lineno}: frameRate={raw} is not a number of frames per "
+                             "second above 0")
+    return rate
 
 
 def is_sequence_dir(path: str | os.PathLike) -> bool:
