@@ -235,3 +235,21 @@ def test_a_malformed_gt_of_a_video_stops_before_tracking(synth, tmp_path):
     gt.write_text("1,1,10,10,20,40,1,1,1\n2,1,10,oops,20,40,1,1,1\n")
     with pytest.raises(MotFormatError, match=rf"{gt}:2: not a number"):
         open_videos(_video_args(video, gt=str(gt)))
+
+
+def test_an_unwritable_video_path_stops_before_tracking(synth, tmp_path):
+    from tracker_proc.draw import OutputError
+
+    seq_dir, _ = synth
+    (tmp_path / "file").write_text("")
+    with pytest.raises(OutputError, match=r"file/a.mp4: cannot create its folder"):
+        Annotator(tmp_path / "file" / "a.mp4")
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--out", str(out),
+         "--save-video", str(tmp_path / "annotated"), "--threads", "1", "--device", "cpu"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"error: {tmp_path / 'annotated'}: OpenCV cannot write an mp4v video" in proc.stderr
+    assert not (out / "synth.txt").exists() and not (out / "synth.partial.txt").exists()
+    assert not list(tmp_path.glob(".*probe*"))

@@ -166,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.detector import DetectorError
+    from tracker_proc.draw import OutputError
     from tracker_proc.link import LearnerError, LearnerLink
     from tracker_proc.motio import MotFormatError, find_sequences, load_sequence
     from tracker_proc.plots import PlotsUnavailable
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             if recorder:
                 recorder.result(seq.name, report.frames, describer.version, Path(report.results))
             print(summary_line(report), flush=True)
-    except (MotFormatError, DetectorError, PlotsUnavailable) as exc:
+    except (MotFormatError, DetectorError, PlotsUnavailable, OutputError) as exc:
         log(f"error: {exc}")
         return 2
     except LearnerError as exc:

@@ -9,6 +9,7 @@ the track it joined or started. The results file later drops tracks shorter than
 from __future__ import annotations
 
 import colorsys
+import contextlib
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,14 +57,40 @@ def id_colour(track_id: int) -> tuple[int, int, int]:
     return int(255 * b), int(255 * g), int(255 * r)
 
 
-def open_video_writer(path: str | Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
-    """An ``mp4v`` :class:`cv2.VideoWriter` for frames of ``size`` = (width, height)."""
+class OutputError(OSError):
+    """The annotated video or frames cannot be written where asked."""
+
+
+def open_video_writer(path: str | Path, fps: float, size: tuple[int, int],
+                      name: str | Path | None = None) -> cv2.VideoWriter:
+    """An ``mp4v`` :class:`cv2.VideoWriter` for frames of ``size`` = (width, height); raises
+    :class:`OutputError` naming ``name`` (default: ``path``) when it cannot be opened. The
+    encoder's 4:2:0 chroma needs even sizes: an odd width or height loses its last column or
+    row."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    name = name or path
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{name}: cannot create its folder: {exc}") from None
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*FOURCC), float(fps), size)
     if not writer.isOpened():
-        raise OSError(f"{path}: OpenCV cannot write an {FOURCC} video here")
+        raise OutputError(f"{name}: OpenCV cannot write an {FOURCC} video there (a writable "
+                          "folder, and a video name such as .mp4?)")
     return writer
+
+
+def check_video_writer(path: str | Path, fps: float) -> None:
+    """Raise :class:`OutputError` now, before tracking, if no video can be written at ``path``
+    (its folder cannot be made or written, or OpenCV knows no container for its suffix): a
+    probe of the same folder and suffix is opened, then removed."""
+    path = Path(path)
+    probe = path.with_name(f".{path.stem}.probe{path.suffix}")
+    try:
+        open_video_writer(probe, fps, (64, 64), name=path).release()
+    finally:
+        with contextlib.suppress(OSError):  # nothing was made when the folder could not be
+            probe.unlink(missing_ok=True)
 
 
 class Annotator:
@@ -84,8 +111,13 @@ class Annotator:
                  fps: float = 30.0, config: TrackerConfig | HybridConfig | None = None) -> None:
         self.video = Path(video) if video else None
         self.frames_dir = Path(frames_dir) if frames_dir else None
+        if self.video:  # fail before tracking, not at frame 1
+            check_video_writer(self.video, fps)
         if self.frames_dir:
-            self.frames_dir.mkdir(parents=True, exist_ok=True)
+            try:
+                self.frames_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise OutputError(f"{self.frames_dir}: cannot create it: {exc}") from None
         self.fps = fps
         if isinstance(config, HybridConfig):
             self.min_length = config.min_hits
@@ -143,7 +175,9 @@ class Annotator:
                                                  (img.shape[1], img.shape[0]))
             self._writer.write(img)
         if self.frames_dir:
-            cv2.imwrite(str(self.frames_dir / f"{view.frame:06d}.png"), img)
+            png = self.frames_dir / f"{view.frame:06d}.png"
+            if not cv2.imwrite(str(png), img):
+                raise OutputError(f"{png}: OpenCV could not write it")
         self.written += 1
 
     def close(self, report=None) -> None:
