@@ -253,3 +253,24 @@ def test_an_unwritable_video_path_stops_before_tracking(synth, tmp_path):
     assert f"error: {tmp_path / 'annotated'}: OpenCV cannot write an mp4v video" in proc.stderr
     assert not (out / "synth.txt").exists() and not (out / "synth.partial.txt").exists()
     assert not list(tmp_path.glob(".*probe*"))
+
+
+def test_a_truncated_video_file_is_warned_and_recorded(tmp_path, capsys):
+    path = tmp_path / "cut.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        writer.write(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+    writer.release()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    seq = VideoSequence(str(path), detections={})
+    assert seq.num_frames == 50  # the header still says 50
+    describer = HotSwapDescriber("alexnet3", load_pretrained("alexnet3", log=lambda _m: None))
+    report = track_sequence(seq, describer, tmp_path / "out", progress=False)
+    seq.close()
+    assert 0 < report.frames < 50 and report.frames_expected == 50
+    saved = json.loads((tmp_path / "out" / "cut.run.json").read_text())
+    assert (saved["frames"], saved["frames_expected"]) == (report.frames, 50)
+    err = capsys.readouterr().err
+    assert f"{path}: the stream ended after frame {report.frames}, before the 50 frames" in err

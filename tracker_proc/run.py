@@ -40,6 +40,9 @@ class SequenceReport:
     # width or height; a frame after the last image.
     invalid_boxes: int = 0
     rows_beyond_end: int = 0
+    # A video file that stopped decoding before the frame count it states: that count (frames
+    # is the last frame decoded); None when it ended where it said.
+    frames_expected: int | None = None
     seconds: float = 0.0
     fps: float = 0.0
     tracks: int = 0
@@ -139,6 +142,12 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             with watch("decode"):
                 image = seq.read_frame(frame)
             if image is None:  # the stream ended (a video's frame count is an estimate)
+                if not getattr(seq, "live", False) and frame <= seq.num_frames < sys.maxsize:
+                    report.frames_expected = seq.num_frames  # a truncated file, most likely
+                    _warn(f"{getattr(seq, 'where', seq.name)}: the stream ended after frame "
+                          f"{frame - 1}, before the {seq.num_frames} frames the file states "
+                          "(truncated?); what was decoded is tracked (run.json "
+                          "frames_expected)")
                 break
             with detect():
                 dets = seq.frame_detections(frame)
