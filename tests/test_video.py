@@ -274,3 +274,19 @@ def test_a_truncated_video_file_is_warned_and_recorded(tmp_path, capsys):
     assert (saved["frames"], saved["frames_expected"]) == (report.frames, 50)
     err = capsys.readouterr().err
     assert f"{path}: the stream ended after frame {report.frames}, before the 50 frames" in err
+
+
+def test_a_videos_det_file_is_vetted_as_a_folders(synth, tmp_path):
+    from tracker_proc.video import open_videos
+
+    _, video = synth
+    det = tmp_path / "det.txt"
+    det.write_text("2,-1,10,10,20,40,0.9\n1,-1,10,10,20,40,0.9\n1,-1,30,10,-5,40,0.9\n"
+                   "900,-1,10,10,20,40,0.9\n")
+    seq = open_videos(_video_args(video, det=str(det)))[0]()
+    assert seq.skipped == {"invalid_boxes": 1}  # frame 900: kept (the length is an estimate)
+    assert len(seq.notes) == 2
+    assert seq.notes[0].startswith(f"{det}:2: frame 1 after frame 2: rows are out of frame order")
+    assert seq.notes[1].startswith(f"{det}:3: a box of zero or negative size (w -5, h 40)")
+    assert len(seq.frame_detections(1)) == 1 and len(seq.frame_detections(900)) == 1
+    seq.close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import configparser
 import math
 import os
+import sys
 from collections.abc import Iterable
 from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field
@@ -282,10 +283,25 @@ def _check_images(root: Path, info: SequenceInfo, names: set[str], stated: bool)
                 f"{len(beyond)} more frames (up to {beyond[-1]})")
 
 
-def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length: int,
+def load_detections(det_path: Path, length: int | None,
+                    ) -> tuple[dict[int, np.ndarray], dict[str, int], list[str]]:
+    """A detections file (a folder's ``det/det.txt``, a video's ``--det``) parsed and vetted
+    (:func:`_vet_detections`): the rows by frame (:func:`detections_by_frame`), the rows
+    skipped by reason and the notes. ``length``: the sequence's last frame, or None when it is
+    not known (a video's container only estimates it), which keeps rows of any frame."""
+    rows, lines = read_mot_rows(det_path)
+    skipped: dict[str, int] = {}
+    notes: list[str] = []
+    if len(rows):
+        rows = _vet_detections(det_path, rows, lines, length, skipped, notes)
+    return detections_by_frame(rows), skipped, notes
+
+
+def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length: int | None,
                     skipped: dict[str, int], notes: list[str]) -> np.ndarray:
     """Leave out the rows no frame can use, counted in ``skipped`` and noted once per kind
-    (naming the first line); note rows out of frame order (they are sorted, not refused)."""
+    (naming the first line); note rows out of frame order (they are sorted, not refused).
+    ``length`` None: no check of rows beyond the end."""
     if len(rows) > 1 and (back := np.flatnonzero(np.diff(rows[:, 0]) < 0)).size:
         i = back[0] + 1
         notes.append(f"{det_path}:{lines[i]}: frame {rows[i, 0]:.0f} after frame "
@@ -293,7 +309,7 @@ def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length:
     checks = (
         ("invalid_boxes", lambda r: (r[:, 4] <= 0) | (r[:, 5] <= 0),
          lambda r: f"a box of zero or negative size (w {r[4]:g}, h {r[5]:g})"),
-        ("rows_beyond_end", lambda r: r[:, 0] > length,
+        ("rows_beyond_end", lambda r: r[:, 0] > (sys.maxsize if length is None else length),
          lambda r: f"frame {r[0]:.0f} is beyond the sequence's last frame, {length}"),
     )
     for key, test, what in checks:
@@ -335,12 +351,7 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
         info.im_ext = Path(images[0]).suffix
         info.length = sum(Path(n).suffix == info.im_ext for n in names)
     _check_images(root, info, names, stated is not None and stated.length > 0)
-    rows, lines = read_mot_rows(det_path)
-    skipped: dict[str, int] = {}
-    notes: list[str] = []
-    if len(rows):
-        rows = _vet_detections(det_path, rows, lines, info.length, skipped, notes)
-    detections = detections_by_frame(rows)
+    detections, skipped, notes = load_detections(det_path, info.length)
     gt = root / "gt" / "gt.txt"
     gt_path = gt if gt.is_file() else None
     return Sequence(root=root, info=info, detections=detections, gt_path=gt_path,

@@ -18,12 +18,7 @@ import cv2
 import numpy as np
 
 from tracker_proc.detector import DETECTORS, Detector
-from tracker_proc.motio import (
-    MotFormatError,
-    SequenceInfo,
-    detections_by_frame,
-    read_mot_file,
-)
+from tracker_proc.motio import MotFormatError, SequenceInfo, load_detections, read_mot_file
 
 UNBOUNDED = sys.maxsize  # num_frames of a camera: it runs until stopped
 
@@ -38,6 +33,8 @@ class VideoSequence:
     detector : called on every frame's RGB image when ``detections`` is None
     gt_path : ground truth in MOT format, if any
     gt : its rows (:func:`~tracker_proc.motio.read_mot_file`); default: read from ``gt_path``
+    skipped, notes : what vetting the ``--det`` file left out, and its warnings
+        (:func:`~tracker_proc.motio.load_detections`), as :class:`~tracker_proc.motio.Sequence`
     name : default: the file's stem, or ``camera<N>``
 
     Attributes
@@ -48,7 +45,9 @@ class VideoSequence:
 
     def __init__(self, source: str | int, detections: dict[int, np.ndarray] | None = None,
                  detector: Detector | None = None, gt_path: Path | None = None,
-                 name: str | None = None, gt: np.ndarray | None = None) -> None:
+                 name: str | None = None, gt: np.ndarray | None = None,
+                 skipped: dict[str, int] | None = None, notes: list[str] | None = None,
+                 ) -> None:
         if detections is None and detector is None:
             raise ValueError("a video needs detections or a detector")
         self.source = source
@@ -72,6 +71,7 @@ class VideoSequence:
         self.detects = detections is None
         self.gt_path = gt_path
         self.gt = gt if gt is not None or gt_path is None else read_mot_file(gt_path)
+        self.skipped, self.notes = dict(skipped or {}), list(notes or [])
         self._next = 1
         self._image: np.ndarray | None = None
 
@@ -174,7 +174,9 @@ def open_videos(args: argparse.Namespace, device: str = "cpu",
     (with a fresh detector, whose state belongs to one stream)."""
     from tracker_proc.detector import make_detector
 
-    dets = detections_by_frame(read_mot_file(args.det)) if args.det else None
+    # Vetted as a folder's det.txt; the length is unknown (the container's is an estimate), so
+    # rows after the last frame are not counted.
+    dets, skipped, notes = load_detections(Path(args.det), None) if args.det else (None, {}, [])
     gt_path = Path(args.gt) if args.gt else None
     gt = read_mot_file(gt_path) if gt_path else None  # a malformed line stops before tracking
     sources: list[str | int] = [*(args.video or [])]
@@ -185,7 +187,8 @@ def open_videos(args: argparse.Namespace, device: str = "cpu",
         def open_one() -> VideoSequence:
             detector = None if dets is not None else make_detector(
                 args.detector, args.min_person, device, args.detector_weights, log=log)
-            return VideoSequence(src, dets, detector, gt_path, gt=gt)
+            return VideoSequence(src, dets, detector, gt_path, gt=gt, skipped=skipped,
+                                 notes=notes)
         return open_one
 
     return [opener(s) for s in sources]
