@@ -290,3 +290,28 @@ def test_a_videos_det_file_is_vetted_as_a_folders(synth, tmp_path):
     assert seq.notes[1].startswith(f"{det}:3: a box of zero or negative size (w -5, h 40)")
     assert len(seq.frame_detections(1)) == 1 and len(seq.frame_detections(900)) == 1
     seq.close()
+
+
+def test_two_sources_of_one_name_are_refused_before_tracking(synth, tmp_path):
+    import shutil
+
+    from tracker_proc.__main__ import duplicate_name
+
+    seq_dir, video = synth
+    (tmp_path / "day2").mkdir()
+    other = tmp_path / "day2" / video.name
+    shutil.copy(video, other)
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tracker_proc", "--video", str(video), str(other), "--out",
+         str(out), "--threads", "1", "--device", "cpu"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: {video} and {other} are both named 'synth'" in proc.stderr
+    assert not out.exists() or not list(out.iterdir())
+    # A folder whose seqinfo.ini names it like a video (seqinfo's name, not the folder's).
+    from tracker_proc.motio import sequence_name
+    assert sequence_name(seq_dir) == "synth"
+    assert "are both named 'synth'" in duplicate_name([("synth", str(seq_dir)),
+                                                       ("synth", str(video))])
+    assert duplicate_name([("a", "x"), ("b", "y")]) is None

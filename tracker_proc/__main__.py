@@ -139,6 +139,19 @@ def summary_line(report) -> str:
     return ", ".join(parts)
 
 
+def duplicate_name(sources: list[tuple[str, str]]) -> str | None:
+    """What is wrong when two sources, ``(name, source)`` pairs, share a name: their outputs
+    (``OUT/<name>.txt``, ``.run.json``, the video, ``summary.json``'s key) would overwrite each
+    other's. None when every name is distinct."""
+    seen: dict[str, str] = {}
+    for name, source in sources:
+        if name in seen:
+            return (f"{seen[name]} and {source} are both named {name!r}: their outputs in --out "
+                    "would overwrite each other (rename one, or run them separately)")
+        seen[name] = source
+    return None
+
+
 def _stop_on_signal(signum: int, _frame: object) -> None:
     """SIGTERM and SIGINT unwind like an exception (exit status 128 + signal), so the rows
     tracked so far reach <name>.partial.txt and the learner gets its bye; a second one of
@@ -168,17 +181,23 @@ def main(argv: list[str] | None = None) -> int:
     from tracker_proc.detector import DetectorError
     from tracker_proc.draw import OutputError
     from tracker_proc.link import LearnerError, LearnerLink
-    from tracker_proc.motio import MotFormatError, find_sequences, load_sequence
+    from tracker_proc.motio import MotFormatError, find_sequences, load_sequence, sequence_name
     from tracker_proc.plots import PlotsUnavailable
     from tracker_proc.run import track_sequence
     from tracker_proc.sinks import make_sinks
-    from tracker_proc.video import open_videos
+    from tracker_proc.video import open_videos, source_name, video_sources
 
     def log(msg: str) -> None:
         print(f"[tracker] {msg}", file=sys.stderr, flush=True)
 
     try:
         seq_dirs = find_sequences(args.seq) if args.seq else []
+        named = [(sequence_name(d), str(d)) for d in seq_dirs] + [
+            (source_name(s), f"--camera {s}" if isinstance(s, int) else s)
+            for s in video_sources(args)]
+        if clash := duplicate_name(named):
+            log(f"error: {clash}")
+            return 2
         curve = None
         if args.curve_server_key or args.curve_client_secret:
             if not (args.curve_server_key and args.curve_client_secret and args.endpoint):

@@ -237,6 +237,13 @@ def _frame_rate(path: Path, raw: str) -> float:
     return rate
 
 
+def sequence_name(root: str | os.PathLike) -> str:
+    """The name a sequence folder's outputs take: ``seqinfo.ini``'s ``name``, else the folder's."""
+    root = Path(root)
+    info = _read_seqinfo(root)
+    return info.name if info else root.name
+
+
 def is_sequence_dir(path: str | os.PathLike) -> bool:
     p = Path(path)
     return (p / "det" / "det.txt").is_file()

@@ -23,6 +23,16 @@ from tracker_proc.motio import MotFormatError, SequenceInfo, load_detections, re
 UNBOUNDED = sys.maxsize  # num_frames of a camera: it runs until stopped
 
 
+def source_name(source: str | int) -> str:
+    """The name a video's or camera's outputs take: the file's stem, or ``camera<N>``."""
+    return f"camera{source}" if isinstance(source, int) else Path(source).stem
+
+
+def video_sources(args: argparse.Namespace) -> list[str | int]:
+    """The ``--video`` files, then the ``--camera``, in the order they are tracked."""
+    return [*(args.video or []), *([] if args.camera is None else [args.camera])]
+
+
 class VideoSequence:
     """A video file or camera, decoded in order.
 
@@ -59,7 +69,7 @@ class VideoSequence:
         count = 0 if self.live else int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
         fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.info = SequenceInfo(
-            name=name or (f"camera{source}" if self.live else Path(source).stem),
+            name=name or source_name(source),
             im_dir="", frame_rate=fps if 0 < fps < 1000 else 30.0,
             # Containers may not know their length (count 0): read until the stream ends.
             length=count if count > 0 else UNBOUNDED,
@@ -179,9 +189,7 @@ def open_videos(args: argparse.Namespace, device: str = "cpu",
     dets, skipped, notes = load_detections(Path(args.det), None) if args.det else (None, {}, [])
     gt_path = Path(args.gt) if args.gt else None
     gt = read_mot_file(gt_path) if gt_path else None  # a malformed line stops before tracking
-    sources: list[str | int] = [*(args.video or [])]
-    if args.camera is not None:
-        sources.append(args.camera)
+    sources = video_sources(args)
 
     def opener(src: str | int):
         def open_one() -> VideoSequence:
