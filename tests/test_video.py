@@ -315,3 +315,20 @@ def test_two_sources_of_one_name_are_refused_before_tracking(synth, tmp_path):
     assert "are both named 'synth'" in duplicate_name([("synth", str(seq_dir)),
                                                        ("synth", str(video))])
     assert duplicate_name([("a", "x"), ("b", "y")]) is None
+
+
+def test_a_missing_detector_fails_before_the_first_sequence(synth, tmp_path):
+    import shutil
+
+    seq_dir, video = synth
+    video = Path(shutil.copy(video, tmp_path / "clip.mp4"))  # a name of its own
+    out = tmp_path / "out"
+    missing = tmp_path / "none.pth"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--video", str(video),
+         "--detector", "torchvision", "--detector-weights", str(missing), "--out", str(out),
+         "--threads", "1", "--device", "cpu"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"error: --detector-weights {missing}: no such file" in proc.stderr
+    assert not (out / "synth.txt").exists()  # the folder before the video was not tracked

@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     from tracker_proc.motio import MotFormatError, find_sequences, load_sequence, sequence_name
     from tracker_proc.plots import PlotsUnavailable
     from tracker_proc.run import track_sequence
-    from tracker_proc.sinks import make_sinks
+    from tracker_proc.sinks import make_sinks, preflight
     from tracker_proc.video import open_videos, source_name, video_sources
 
     def log(msg: str) -> None:
@@ -205,10 +205,12 @@ def main(argv: list[str] | None = None) -> int:
                                  "with --endpoint")
             curve = ClientKeys.load(args.curve_server_key, args.curve_client_secret)
         state = load_pretrained(args.model, args.weights, log=log)
-        # Opening a source builds its detector: a missing one fails here, before tracking.
+        # Sources open lazily, one at a time: a missing detector or matplotlib must fail here,
+        # before the first sequence is tracked (launch.py does the same before it starts us).
+        preflight(args, log=log)
         openers = [lambda d=d: load_sequence(d) for d in seq_dirs] + \
             open_videos(args, str(device), log)
-    except (MotFormatError, WeightsError, CurveError) as exc:
+    except (MotFormatError, WeightsError, CurveError, DetectorError, PlotsUnavailable) as exc:
         log(f"error: {exc}")
         return 2
     if (args.video or args.camera is not None) and not args.det:
