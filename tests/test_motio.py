@@ -59,6 +59,20 @@ def test_write_results_is_sorted_and_formatted(tmp_path):
     ]
 
 
+
+def test_write_results_is_durable_and_its_temporary_unique(tmp_path, monkeypatch):
+    import os
+
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(fd) or fsync(fd))
+    p = tmp_path / "r.txt"
+    (tmp_path / "r.txt.tmp").mkdir()  # another writer's temporary under the old fixed name
+    write_results(p, [(1, 2, 0, 0, 1, 1)])
+    assert p.read_text() == "1,2,0.00,0.00,1.00,1.00,1,-1,-1,-1\n"
+    assert synced  # flushed to disk before the rename (shared.files.atomic_write)
+
+
 def test_boxes_are_one_based_and_clipped():
     assert box_pixels(np.array([1, 1, 10, 5]), 100, 100) == (0, 0, 10, 5)
     assert box_pixels(np.array([-20, 90, 30, 30]), 100, 100) == (0, 89, 9, 100)

@@ -19,6 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from shared.files import atomic_write
+
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp")
 
 
@@ -85,7 +87,8 @@ def detections_by_frame(rows: np.ndarray) -> dict[int, np.ndarray]:
 
 
 def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
-    """Write tracker output as ``frame,id,x,y,w,h,1,-1,-1,-1`` lines, atomically.
+    """Write tracker output as ``frame,id,x,y,w,h,1,-1,-1,-1`` lines, atomically and durably
+    (:func:`shared.files.atomic_write`).
 
     ``rows`` holds ``(frame, id, x, y, w, h)``; they are sorted by frame then id so that the file
     is a pure function of the rows, whatever order they came in.
@@ -93,11 +96,9 @@ def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
     path = Path(path)
     ordered = sorted((int(r[0]), int(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]))
                      for r in rows)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        for f, i, x, y, w, h in ordered:
-            fh.write(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n")
-    os.replace(tmp, path)
+    text = "".join(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n"
+                   for f, i, x, y, w, h in ordered)
+    atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
 @dataclass

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import msgpack
 
+from shared.files import file_sha256
 from shared.protocol import part_bytes, part_view
 
 FORMAT = "delta-recording"
@@ -84,7 +85,7 @@ class Recorder:
 
     def result(self, seq: str, frames: int, model_version: int, results: Path) -> None:
         """Record the digest of a finished sequence's results file."""
-        digest = hashlib.sha256(Path(results).read_bytes()).hexdigest().encode()
+        digest = file_sha256(results).encode()
         self._fh.write(self._packer.pack({
             "i": self._n, "dir": "result", "seq": seq, "frame": frames,
             "model_version": model_version, "parts": [digest]}))
