@@ -136,3 +136,62 @@ def test_async_link_never_waits_on_an_absent_learner(tmp_path, monkeypatch):
     assert link.stats.dropped > 0 and link.stats.sent + link.stats.dropped == 40
     link.close()
     ctx.term()
+
+
+def test_a_late_seq_done_is_not_the_next_sequences_summary(tmp_path, monkeypatch):
+    import tracker_proc.link as link_module
+
+    monkeypatch.setattr(link_module, "HANDSHAKE_WAIT", 0.1)
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/late.sock"
+    router = ctx.socket(zmq.ROUTER)
+    router.bind(endpoint)
+    link = LearnerLink(endpoint, HELLO, mode="async", context=ctx)
+    link.connect()  # no welcome: async goes on
+    link.start_sequence("s1")
+    assert link.end_sequence(3, wait=0.1) is None  # the summary of s1 is late
+    ident = None
+    while True:  # the learner takes in hello, seq_start and seq_end of s1
+        ident, *parts = router.recv_multipart()
+        if isinstance(P.decode(parts), P.SeqEnd):
+            break
+    link.start_sequence("s2")
+
+    def done(seq, frames):
+        return P.SeqDone(stream="t", seq=seq, frames=frames, triplets=0, batches=1,
+                         model_version=0)
+
+    router.send_multipart([ident, *P.encode(done("s1", 3))])  # s1's, after s2 began
+    router.send_multipart([ident, *P.encode(done("s2", 5))])
+    summary = link.end_sequence(5, wait=5)
+    assert summary is not None and (summary.seq, summary.frames) == ("s2", 5)
+    link.close()
+    router.close(0)
+    ctx.term()
+
+
+def test_async_link_keeps_no_table_of_every_ack(tmp_path):
+    import time
+
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/acks.sock"
+    fake = FakeLearner(ctx, endpoint)
+    fake.start()
+    link = LearnerLink(endpoint, HELLO, mode="async", timeout=10, context=ctx)
+    link.connect()
+    link.start_sequence("s")
+    empty = np.zeros((0, 4, 4, 3), np.uint8)
+    last_sent = 0
+    for frame in range(1, 301):
+        if link.send_frame(frame, np.zeros((0, 4)), empty):
+            last_sent = frame
+        if (w := link.weights_due(frame)) is not None:
+            link.applied(w.version)
+        time.sleep(0.001)
+    assert last_sent > 100
+    link._wait(lambda: link._last_ack >= last_sent, "the last ack")
+    link.weights_due(300)
+    assert len(link._acks) <= 1  # a camera's endless sequence stays bounded
+    link.close()
+    fake.join(5)
+    ctx.term()

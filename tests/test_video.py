@@ -217,3 +217,118 @@ def test_launch_passes_the_video_flags_on(synth, tmp_path):
         launch.parse_args(["--video", str(video), str(video), "--det", det])
     with pytest.raises(SystemExit):
         launch.parse_args(["--video", str(tmp_path / "missing.mp4")])
+
+
+def _video_args(video, **kw):
+    import argparse
+
+    return argparse.Namespace(**{"video": [str(video)], "camera": None, "det": None, "gt": None,
+                                 "detector": "motion", "min_person": None,
+                                 "detector_weights": None, **kw})
+
+
+def test_a_malformed_gt_of_a_video_stops_before_tracking(synth, tmp_path):
+    from tracker_proc.video import open_videos
+
+    _, video = synth
+    gt = tmp_path / "gt.txt"
+    gt.write_text("1,1,10,10,20,40,1,1,1\n2,1,10,oops,20,40,1,1,1\n")
+    with pytest.raises(MotFormatError, match=rf"{gt}:2: not a number"):
+        open_videos(_video_args(video, gt=str(gt)))
+
+
+def test_an_unwritable_video_path_stops_before_tracking(synth, tmp_path):
+    from tracker_proc.draw import OutputError
+
+    seq_dir, _ = synth
+    (tmp_path / "file").write_text("")
+    with pytest.raises(OutputError, match=r"file/a.mp4: cannot create its folder"):
+        Annotator(tmp_path / "file" / "a.mp4")
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--out", str(out),
+         "--save-video", str(tmp_path / "annotated"), "--threads", "1", "--device", "cpu"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"error: {tmp_path / 'annotated'}: OpenCV cannot write an mp4v video" in proc.stderr
+    assert not (out / "synth.txt").exists() and not (out / "synth.partial.txt").exists()
+    assert not list(tmp_path.glob(".*probe*"))
+
+
+def test_a_truncated_video_file_is_warned_and_recorded(tmp_path, capsys):
+    path = tmp_path / "cut.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        writer.write(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+    writer.release()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    seq = VideoSequence(str(path), detections={})
+    assert seq.num_frames == 50  # the header still says 50
+    describer = HotSwapDescriber("alexnet3", load_pretrained("alexnet3", log=lambda _m: None))
+    report = track_sequence(seq, describer, tmp_path / "out", progress=False)
+    seq.close()
+    assert 0 < report.frames < 50 and report.frames_expected == 50
+    saved = json.loads((tmp_path / "out" / "cut.run.json").read_text())
+    assert (saved["frames"], saved["frames_expected"]) == (report.frames, 50)
+    err = capsys.readouterr().err
+    assert f"{path}: the stream ended after frame {report.frames}, before the 50 frames" in err
+
+
+def test_a_videos_det_file_is_vetted_as_a_folders(synth, tmp_path):
+    from tracker_proc.video import open_videos
+
+    _, video = synth
+    det = tmp_path / "det.txt"
+    det.write_text("2,-1,10,10,20,40,0.9\n1,-1,10,10,20,40,0.9\n1,-1,30,10,-5,40,0.9\n"
+                   "900,-1,10,10,20,40,0.9\n")
+    seq = open_videos(_video_args(video, det=str(det)))[0]()
+    assert seq.skipped == {"invalid_boxes": 1}  # frame 900: kept (the length is an estimate)
+    assert len(seq.notes) == 2
+    assert seq.notes[0].startswith(f"{det}:2: frame 1 after frame 2: rows are out of frame order")
+    assert seq.notes[1].startswith(f"{det}:3: a box of zero or negative size (w -5, h 40)")
+    assert len(seq.frame_detections(1)) == 1 and len(seq.frame_detections(900)) == 1
+    seq.close()
+
+
+def test_two_sources_of_one_name_are_refused_before_tracking(synth, tmp_path):
+    import shutil
+
+    from tracker_proc.__main__ import duplicate_name
+
+    seq_dir, video = synth
+    (tmp_path / "day2").mkdir()
+    other = tmp_path / "day2" / video.name
+    shutil.copy(video, other)
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tracker_proc", "--video", str(video), str(other), "--out",
+         str(out), "--threads", "1", "--device", "cpu"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: {video} and {other} are both named 'synth'" in proc.stderr
+    assert not out.exists() or not list(out.iterdir())
+    # A folder whose seqinfo.ini names it like a video (seqinfo's name, not the folder's).
+    from tracker_proc.motio import sequence_name
+    assert sequence_name(seq_dir) == "synth"
+    assert "are both named 'synth'" in duplicate_name([("synth", str(seq_dir)),
+                                                       ("synth", str(video))])
+    assert duplicate_name([("a", "x"), ("b", "y")]) is None
+
+
+def test_a_missing_detector_fails_before_the_first_sequence(synth, tmp_path):
+    import shutil
+
+    seq_dir, video = synth
+    video = Path(shutil.copy(video, tmp_path / "clip.mp4"))  # a name of its own
+    out = tmp_path / "out"
+    missing = tmp_path / "none.pth"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--video", str(video),
+         "--detector", "torchvision", "--detector-weights", str(missing), "--out", str(out),
+         "--threads", "1", "--device", "cpu"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"error: --detector-weights {missing}: no such file" in proc.stderr
+    assert not (out / "synth.txt").exists()  # the folder before the video was not tracked

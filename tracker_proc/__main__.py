@@ -139,6 +139,19 @@ def summary_line(report) -> str:
     return ", ".join(parts)
 
 
+def duplicate_name(sources: list[tuple[str, str]]) -> str | None:
+    """What is wrong when two sources, ``(name, source)`` pairs, share a name: their outputs
+    (``OUT/<name>.txt``, ``.run.json``, the video, ``summary.json``'s key) would overwrite each
+    other's. None when every name is distinct."""
+    seen: dict[str, str] = {}
+    for name, source in sources:
+        if name in seen:
+            return (f"{seen[name]} and {source} are both named {name!r}: their outputs in --out "
+                    "would overwrite each other (rename one, or run them separately)")
+        seen[name] = source
+    return None
+
+
 def _stop_on_signal(signum: int, _frame: object) -> None:
     """SIGTERM and SIGINT unwind like an exception (exit status 128 + signal), so the rows
     tracked so far reach <name>.partial.txt and the learner gets its bye; a second one of
@@ -166,18 +179,25 @@ def main(argv: list[str] | None = None) -> int:
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.detector import DetectorError
+    from tracker_proc.draw import OutputError
     from tracker_proc.link import LearnerError, LearnerLink
-    from tracker_proc.motio import MotFormatError, find_sequences, load_sequence
+    from tracker_proc.motio import MotFormatError, find_sequences, load_sequence, sequence_name
     from tracker_proc.plots import PlotsUnavailable
     from tracker_proc.run import track_sequence
-    from tracker_proc.sinks import make_sinks
-    from tracker_proc.video import open_videos
+    from tracker_proc.sinks import make_sinks, preflight
+    from tracker_proc.video import open_videos, source_name, video_sources
 
     def log(msg: str) -> None:
         print(f"[tracker] {msg}", file=sys.stderr, flush=True)
 
     try:
         seq_dirs = find_sequences(args.seq) if args.seq else []
+        named = [(sequence_name(d), str(d)) for d in seq_dirs] + [
+            (source_name(s), f"--camera {s}" if isinstance(s, int) else s)
+            for s in video_sources(args)]
+        if clash := duplicate_name(named):
+            log(f"error: {clash}")
+            return 2
         curve = None
         if args.curve_server_key or args.curve_client_secret:
             if not (args.curve_server_key and args.curve_client_secret and args.endpoint):
@@ -185,10 +205,12 @@ def main(argv: list[str] | None = None) -> int:
                                  "with --endpoint")
             curve = ClientKeys.load(args.curve_server_key, args.curve_client_secret)
         state = load_pretrained(args.model, args.weights, log=log)
-        # Opening a source builds its detector: a missing one fails here, before tracking.
+        # Sources open lazily, one at a time: a missing detector or matplotlib must fail here,
+        # before the first sequence is tracked (launch.py does the same before it starts us).
+        preflight(args, log=log)
         openers = [lambda d=d: load_sequence(d) for d in seq_dirs] + \
             open_videos(args, str(device), log)
-    except (MotFormatError, WeightsError, CurveError) as exc:
+    except (MotFormatError, WeightsError, CurveError, DetectorError, PlotsUnavailable) as exc:
         log(f"error: {exc}")
         return 2
     if (args.video or args.camera is not None) and not args.det:
@@ -233,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
             if recorder:
                 recorder.result(seq.name, report.frames, describer.version, Path(report.results))
             print(summary_line(report), flush=True)
-    except (MotFormatError, DetectorError, PlotsUnavailable) as exc:
+    except (MotFormatError, DetectorError, PlotsUnavailable, OutputError) as exc:
         log(f"error: {exc}")
         return 2
     except LearnerError as exc:

@@ -176,8 +176,12 @@ class AsyncPolicy:
         return _Wait(2.0 if wait is None else wait, required=False)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
-        """The newest weights received since the last call, or None."""
+        """The newest weights received since the last call, or None. Acknowledgements are not
+        waited for here: all but the newest are let go, or an endless stream (a camera) would
+        keep one per frame."""
         link._drain()  # _receive keeps only the newest weights (newest_weights_only)
+        for f in [f for f in link._acks if f < link._last_ack]:
+            del link._acks[f]
         return link._weights.pop(max(link._weights)) if link._weights else None
 
 
@@ -395,7 +399,9 @@ class LearnerLink:
                 for f in [f for f in self._unacked if f <= msg.frame]:
                     del self._unacked[f]
         elif isinstance(msg, P.SeqDone):
-            self._done = msg
+            # A late summary of an earlier sequence (async waits only briefly) is not this one's.
+            if msg.seq == self.seq:
+                self._done = msg
         elif isinstance(msg, P.Welcome):
             self.welcome = msg
         elif isinstance(msg, P.Error):

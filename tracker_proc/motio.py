@@ -8,7 +8,9 @@ Every parse error names the file and line at fault.
 from __future__ import annotations
 
 import configparser
+import math
 import os
+import sys
 from collections.abc import Iterable
 from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field
@@ -16,6 +18,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from shared.files import atomic_write
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp")
 
@@ -83,7 +87,8 @@ def detections_by_frame(rows: np.ndarray) -> dict[int, np.ndarray]:
 
 
 def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
-    """Write tracker output as ``frame,id,x,y,w,h,1,-1,-1,-1`` lines, atomically.
+    """Write tracker output as ``frame,id,x,y,w,h,1,-1,-1,-1`` lines, atomically and durably
+    (:func:`shared.files.atomic_write`).
 
     ``rows`` holds ``(frame, id, x, y, w, h)``; they are sorted by frame then id so that the file
     is a pure function of the rows, whatever order they came in.
@@ -91,11 +96,9 @@ def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
     path = Path(path)
     ordered = sorted((int(r[0]), int(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]))
                      for r in rows)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        for f, i, x, y, w, h in ordered:
-            fh.write(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n")
-    os.replace(tmp, path)
+    text = "".join(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n"
+                   for f, i, x, y, w, h in ordered)
+    atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
 @dataclass
@@ -124,6 +127,9 @@ class Sequence:
         Frame number (1-based) to an ``(N, 5)`` array of ``x, y, w, h, score``.
     gt_path : Path or None
         ``gt/gt.txt`` when present.
+    gt : np.ndarray or None
+        Its rows (:func:`read_mot_file`), parsed when the sequence is loaded, so that a malformed
+        line stops the run before tracking.
     skipped : dict[str, int]
         ``det.txt`` rows left out, by reason (``invalid_boxes``: zero or negative width or
         height; ``rows_beyond_end``: a frame after the last image).
@@ -137,6 +143,7 @@ class Sequence:
     gt_path: Path | None = None
     skipped: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    gt: np.ndarray | None = field(default=None, repr=False)
     _size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) of frame 1
 
     @property
@@ -205,7 +212,7 @@ def _read_seqinfo(root: Path) -> SequenceInfo | None:
         return SequenceInfo(
             name=sec.get("name", root.name),
             im_dir=sec.get("imDir", "img1"),
-            frame_rate=float(sec.get("frameRate", "30")),
+            frame_rate=_frame_rate(path, sec.get("frameRate", "30")),
             length=int(sec.get("seqLength", "0")),
             width=int(sec.get("imWidth", "0")),
             height=int(sec.get("imHeight", "0")),
@@ -213,6 +220,29 @@ def _read_seqinfo(root: Path) -> SequenceInfo | None:
         )
     except (configparser.Error, KeyError, ValueError) as exc:
         raise MotFormatError(f"{path}: {exc}") from exc
+
+
+def _frame_rate(path: Path, raw: str) -> float:
+    """``seqinfo.ini``'s ``frameRate``: a finite number > 0 (the hybrid tracker divides by it,
+    the annotated video is written at it), else :class:`MotFormatError` naming its line."""
+    try:
+        rate = float(raw)
+    except ValueError:
+        rate = math.nan
+    if not (math.isfinite(rate) and rate > 0):
+        lines = path.read_text(errors="replace").splitlines()
+        lineno = next((n for n, line in enumerate(lines, start=1)
+                       if line.split("=")[0].strip().lower() == "framerate"), 0)
+        raise MotFormatError(f"{path}:{lineno}: frameRate={raw} is not a number of frames per "
+                             "second above 0")
+    return rate
+
+
+def sequence_name(root: str | os.PathLike) -> str:
+    """The name a sequence folder's outputs take: ``seqinfo.ini``'s ``name``, else the folder's."""
+    root = Path(root)
+    info = _read_seqinfo(root)
+    return info.name if info else root.name
 
 
 def is_sequence_dir(path: str | os.PathLike) -> bool:
@@ -261,10 +291,25 @@ def _check_images(root: Path, info: SequenceInfo, names: set[str], stated: bool)
                 f"{len(beyond)} more frames (up to {beyond[-1]})")
 
 
-def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length: int,
+def load_detections(det_path: Path, length: int | None,
+                    ) -> tuple[dict[int, np.ndarray], dict[str, int], list[str]]:
+    """A detections file (a folder's ``det/det.txt``, a video's ``--det``) parsed and vetted
+    (:func:`_vet_detections`): the rows by frame (:func:`detections_by_frame`), the rows
+    skipped by reason and the notes. ``length``: the sequence's last frame, or None when it is
+    not known (a video's container only estimates it), which keeps rows of any frame."""
+    rows, lines = read_mot_rows(det_path)
+    skipped: dict[str, int] = {}
+    notes: list[str] = []
+    if len(rows):
+        rows = _vet_detections(det_path, rows, lines, length, skipped, notes)
+    return detections_by_frame(rows), skipped, notes
+
+
+def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length: int | None,
                     skipped: dict[str, int], notes: list[str]) -> np.ndarray:
     """Leave out the rows no frame can use, counted in ``skipped`` and noted once per kind
-    (naming the first line); note rows out of frame order (they are sorted, not refused)."""
+    (naming the first line); note rows out of frame order (they are sorted, not refused).
+    ``length`` None: no check of rows beyond the end."""
     if len(rows) > 1 and (back := np.flatnonzero(np.diff(rows[:, 0]) < 0)).size:
         i = back[0] + 1
         notes.append(f"{det_path}:{lines[i]}: frame {rows[i, 0]:.0f} after frame "
@@ -272,7 +317,7 @@ def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length:
     checks = (
         ("invalid_boxes", lambda r: (r[:, 4] <= 0) | (r[:, 5] <= 0),
          lambda r: f"a box of zero or negative size (w {r[4]:g}, h {r[5]:g})"),
-        ("rows_beyond_end", lambda r: r[:, 0] > length,
+        ("rows_beyond_end", lambda r: r[:, 0] > (sys.maxsize if length is None else length),
          lambda r: f"frame {r[0]:.0f} is beyond the sequence's last frame, {length}"),
     )
     for key, test, what in checks:
@@ -291,7 +336,8 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
 
     Frame count and image extension come from ``seqinfo.ini`` when present, else from the image
     folder's listing. Every frame must have its image (a missing one is an error naming it, before
-    any frame is tracked); ``det.txt`` rows that no frame can use are skipped and counted in
+    any frame is tracked), and so must every line of ``gt/gt.txt``; ``det.txt`` rows that no
+    frame can use are skipped and counted in
     :attr:`Sequence.skipped` (:func:`_vet_detections`).
     """
     root = Path(root)
@@ -313,12 +359,9 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
         info.im_ext = Path(images[0]).suffix
         info.length = sum(Path(n).suffix == info.im_ext for n in names)
     _check_images(root, info, names, stated is not None and stated.length > 0)
-    rows, lines = read_mot_rows(det_path)
-    skipped: dict[str, int] = {}
-    notes: list[str] = []
-    if len(rows):
-        rows = _vet_detections(det_path, rows, lines, info.length, skipped, notes)
-    detections = detections_by_frame(rows)
+    detections, skipped, notes = load_detections(det_path, info.length)
     gt = root / "gt" / "gt.txt"
-    return Sequence(root=root, info=info, detections=detections,
-                    gt_path=gt if gt.is_file() else None, skipped=skipped, notes=notes)
+    gt_path = gt if gt.is_file() else None
+    return Sequence(root=root, info=info, detections=detections, gt_path=gt_path,
+                    skipped=skipped, notes=notes,
+                    gt=read_mot_file(gt_path) if gt_path else None)

@@ -18,14 +18,19 @@ import cv2
 import numpy as np
 
 from tracker_proc.detector import DETECTORS, Detector
-from tracker_proc.motio import (
-    MotFormatError,
-    SequenceInfo,
-    detections_by_frame,
-    read_mot_file,
-)
+from tracker_proc.motio import MotFormatError, SequenceInfo, load_detections, read_mot_file
 
 UNBOUNDED = sys.maxsize  # num_frames of a camera: it runs until stopped
+
+
+def source_name(source: str | int) -> str:
+    """The name a video's or camera's outputs take: the file's stem, or ``camera<N>``."""
+    return f"camera{source}" if isinstance(source, int) else Path(source).stem
+
+
+def video_sources(args: argparse.Namespace) -> list[str | int]:
+    """The ``--video`` files, then the ``--camera``, in the order they are tracked."""
+    return [*(args.video or []), *([] if args.camera is None else [args.camera])]
 
 
 class VideoSequence:
@@ -37,6 +42,9 @@ class VideoSequence:
     detections : frame -> ``(N, 5)`` rows (from a ``--det`` file), or None to run ``detector``
     detector : called on every frame's RGB image when ``detections`` is None
     gt_path : ground truth in MOT format, if any
+    gt : its rows (:func:`~tracker_proc.motio.read_mot_file`); default: read from ``gt_path``
+    skipped, notes : what vetting the ``--det`` file left out, and its warnings
+        (:func:`~tracker_proc.motio.load_detections`), as :class:`~tracker_proc.motio.Sequence`
     name : default: the file's stem, or ``camera<N>``
 
     Attributes
@@ -47,7 +55,9 @@ class VideoSequence:
 
     def __init__(self, source: str | int, detections: dict[int, np.ndarray] | None = None,
                  detector: Detector | None = None, gt_path: Path | None = None,
-                 name: str | None = None) -> None:
+                 name: str | None = None, gt: np.ndarray | None = None,
+                 skipped: dict[str, int] | None = None, notes: list[str] | None = None,
+                 ) -> None:
         if detections is None and detector is None:
             raise ValueError("a video needs detections or a detector")
         self.source = source
@@ -59,7 +69,7 @@ class VideoSequence:
         count = 0 if self.live else int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
         fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.info = SequenceInfo(
-            name=name or (f"camera{source}" if self.live else Path(source).stem),
+            name=name or source_name(source),
             im_dir="", frame_rate=fps if 0 < fps < 1000 else 30.0,
             # Containers may not know their length (count 0): read until the stream ends.
             length=count if count > 0 else UNBOUNDED,
@@ -70,6 +80,8 @@ class VideoSequence:
         self.detector = detector
         self.detects = detections is None
         self.gt_path = gt_path
+        self.gt = gt if gt is not None or gt_path is None else read_mot_file(gt_path)
+        self.skipped, self.notes = dict(skipped or {}), list(notes or [])
         self._next = 1
         self._image: np.ndarray | None = None
 
@@ -172,17 +184,19 @@ def open_videos(args: argparse.Namespace, device: str = "cpu",
     (with a fresh detector, whose state belongs to one stream)."""
     from tracker_proc.detector import make_detector
 
-    dets = detections_by_frame(read_mot_file(args.det)) if args.det else None
-    gt = Path(args.gt) if args.gt else None
-    sources: list[str | int] = [*(args.video or [])]
-    if args.camera is not None:
-        sources.append(args.camera)
+    # Vetted as a folder's det.txt; the length is unknown (the container's is an estimate), so
+    # rows after the last frame are not counted.
+    dets, skipped, notes = load_detections(Path(args.det), None) if args.det else (None, {}, [])
+    gt_path = Path(args.gt) if args.gt else None
+    gt = read_mot_file(gt_path) if gt_path else None  # a malformed line stops before tracking
+    sources = video_sources(args)
 
     def opener(src: str | int):
         def open_one() -> VideoSequence:
             detector = None if dets is not None else make_detector(
                 args.detector, args.min_person, device, args.detector_weights, log=log)
-            return VideoSequence(src, dets, detector, gt)
+            return VideoSequence(src, dets, detector, gt_path, gt=gt, skipped=skipped,
+                                 notes=notes)
         return open_one
 
     return [opener(s) for s in sources]
