@@ -29,7 +29,7 @@ import tempfile
 from pathlib import Path
 
 from tools.supervisor import LearnerSupervisor, backoff_delay
-from tracker_proc.__main__ import add_tracker_args, tracker_flags
+from tracker_proc.__main__ import add_tracker_args, check_tracker_args, tracker_flags
 from tracker_proc.sinks import LEARNER_TRACE, add_output_args, output_flags, preflight
 from tracker_proc.video import add_video_args, check_video_args, video_flags
 
@@ -81,7 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not args.seq and not args.replay and not args.video and args.camera is None:
         p.error("--seq, --video or --camera is required (or --replay FILE)")
-    if problem := check_video_args(args):
+    if problem := check_video_args(args) or check_tracker_args(args):
         p.error(problem)
     if args.record and args.no_learning:
         p.error("--record: with --no-learning nothing crosses the wire")

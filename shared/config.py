@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 
@@ -38,7 +39,8 @@ class HybridConfig:
 
     high_score: float = field(default=0.5, metadata={
         "help": "detections scoring this or more are confident (ByteTrack's default); scores "
-                "outside [0, 1] count as unknown and confident"})
+                "outside [0, 1] count as unknown and confident, and all of a det file's do "
+                "when any but -1 lies outside"})
     low_score: float = field(default=0.1, metadata={
         "help": "weak detections, [low, high), may only continue a track, by overlap"})
     new_track_score: float = field(default=0.6, metadata={
@@ -54,7 +56,8 @@ class HybridConfig:
     appearance_weight: float = field(default=0.5, metadata={
         "help": "share of appearance in the cost of confirmed tracks, overlap the rest"})
     min_iou: float = field(default=0.3, metadata={
-        "help": "IoU an overlap-only match needs (weak detections, tentative tracks)"})
+        "help": "IoU an overlap-only match needs (the second stage: tracks followed until "
+                "the previous frame, with the detections left, weak ones included)"})
     vouch_iou: float = field(default=0.5, metadata={
         "help": "matches overlapping their prediction this much calibrate the appearance gate"})
     adaptive_gate: bool = field(default=True, metadata={
@@ -82,3 +85,22 @@ class HybridConfig:
     interpolate: bool = field(default=True, metadata={
         "help": "report the frames a re-identified track coasted through (smoothed, else "
                 "linear), in the results file only: never used to associate"})
+
+    def __post_init__(self) -> None:
+        """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""
+        at_least = {"min_hits": 1, "memory": 1, "gate_window": 1, "max_lost_s": 0, "gate_k": 0}
+        above_zero = ("gate_prior", "std_position", "std_velocity", "reference_fps")
+        fractions = ("appearance_weight", "min_iou", "vouch_iou")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool):
+                continue
+            flag = "--hybrid-" + f.name.replace("_", "-")
+            if not math.isfinite(value):
+                raise ValueError(f"{flag} must be a finite number, got {value}")
+            if f.name in at_least and value < at_least[f.name]:
+                raise ValueError(f"{flag} must be >= {at_least[f.name]}, got {value:g}")
+            if f.name in above_zero and value <= 0:
+                raise ValueError(f"{flag} must be > 0, got {value:g}")
+            if f.name in fractions and not 0 <= value <= 1:
+                raise ValueError(f"{flag} must lie in [0, 1], got {value:g}")

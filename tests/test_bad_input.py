@@ -179,6 +179,10 @@ CASES: dict[str, Case] = {
     "det rows out of frame order": Case(_swap_frames(3, 4), 0,
                                         r"warning: {det}:\d+: frame 3 after frame 4: rows are out "
                                         r"of frame order", same_results=True),
+    "det score not a probability": Case(_set_field(5, 6, "2.5"), 0,
+                                        r"warning: {det}:5: score 2.5 is outside \[0, 1\] \(1 "
+                                        r"such rows\): the file's scores are not probabilities",
+                                        same_results=True),
     "det frame beyond the images": Case(
         _edit_det(lambda ls: [*ls, f"{FRAMES + 5},-1,10,20,30,40,0.9,-1,-1,-1"]), 0,
         rf"warning: {{det}}:\d+: frame {FRAMES + 5} is beyond the sequence's last frame, "

@@ -67,7 +67,20 @@ def test_a_tentative_track_ends_at_its_first_miss():
     tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
     _frame(tr, 1, [(0, 100, 50)])
     _frame(tr, 2, [])
-    assert tr.live == [] and len(tr.ended) == 1
+    assert tr.live == [] and tr.ended == []  # never reported, so nothing of it is kept
+
+
+def test_an_ended_track_lets_go_of_its_patches():
+    """A remembered patch is a view into its frame's patch array: an ended track that kept it
+    would keep the whole array, and the tracker would grow with every frame."""
+    tr = HybridTracker(HybridConfig(min_hits=1, max_lost_s=0.1), frame_rate=10)  # 1 frame
+    _frame(tr, 1, [(0, 100, 50), (1, 300, 50)])
+    assert len(tr.live[0].memory) == 1
+    _frame(tr, 2, [(0, 100, 50)])
+    _frame(tr, 3, [(0, 100, 50)])
+    assert [t.track_id for t in tr.ended] == [2]
+    assert len(tr.ended[0].memory) == 0 and tr.ended[0].memory.template.size == 0
+    assert [r[:2] for r in tr.results() if r[1] == 2] == [(1, 2)]  # still reported
 
 
 def test_confirmed_tracks_coast_max_lost_seconds_then_end():
@@ -108,6 +121,36 @@ def test_without_interpolation_only_matched_frames_are_reported(smooth):
     _frame(tr, 9, [])  # a trailing miss is never reported
     assert [r[0] for r in tr.results()] == [1, 2, 3, 4, 7, 8]
     assert HybridTracker(HybridConfig(smooth=smooth, filtered_boxes=False)).results() == []
+
+
+@pytest.mark.parametrize("smooth", [True, False])
+def test_a_frame_whose_update_was_stopped_is_not_reported(smooth, monkeypatch):
+    """Ctrl-C inside update() (its Hungarian, say): the partial results are those of the frames
+    it finished, though the motion state has already moved on."""
+    tr = HybridTracker(HybridConfig(smooth=smooth), frame_rate=30)
+    for f in range(1, 6):
+        _frame(tr, f, [(0, 100 + f, 50)])
+
+    def stopped(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("tracker_proc.hybrid.min_cost_matching", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        _frame(tr, 6, [(0, 106, 50)])
+    assert sorted({r[0] for r in tr.results()}) == [1, 2, 3, 4, 5]
+
+
+def test_the_overlap_only_stage_gates_before_solving():
+    """Weak detections X, Y (stage 2 only) against tracks A, B: IoU A-X 0.38, B-X 0.74, B-Y 0.36,
+    A-Y 0. Solved with A-Y still feasible, B takes X and A-Y is discarded afterwards, so A and Y
+    both go unmatched; gated first, A-X and B-Y both hold."""
+    tr = HybridTracker(HybridConfig(), frame_rate=30)
+    boxes = np.array([[100.0, 100, 40, 80], [124, 100, 40, 80]])
+    desc, patches = np.stack([_desc(0), _desc(1)]), np.zeros((2, 2, 2, 3), np.uint8)
+    for f in range(1, 6):
+        tr.update(f, boxes, desc, patches, np.array([0.9, 0.9]))
+    weak = np.array([[118.0, 100, 40, 80], [143, 100, 40, 80]])
+    assert tr.update(6, weak, desc, patches, np.array([0.3, 0.3])) == [1, 2]
 
 
 def test_appearance_keeps_two_crossing_objects_apart():
@@ -173,6 +216,25 @@ def test_adaptive_gate_follows_the_costs_of_true_matches():
     assert gate.value == gate.floor
 
 
+def test_a_window_shorter_than_min_samples_still_leaves_the_prior():
+    gate = AdaptiveGate(k=3.0, window=10, prior=0.59, min_samples=20)
+    gate.observe(np.full(9, 0.3))
+    assert gate.value == 0.59
+    gate.observe([0.3])
+    assert gate.value == pytest.approx(0.3)  # a full window: MAD 0, the median
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("memory", 0, "--hybrid-memory must be >= 1, got 0"),
+    ("gate_prior", 0.0, "--hybrid-gate-prior must be > 0, got 0"),
+    ("appearance_weight", 1.5, r"--hybrid-appearance-weight must lie in \[0, 1\], got 1.5"),
+    ("max_lost_s", float("nan"), "--hybrid-max-lost-s must be a finite number, got nan"),
+])
+def test_config_refuses_values_the_rules_cannot_work_with(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        HybridConfig(**{field: value})
+
+
 def test_interpolate_gaps_fills_only_short_gaps():
     boxes = [np.array([0.0, 0, 10, 10]), np.array([30.0, 0, 10, 10]),
              np.array([100.0, 0, 10, 10])]
@@ -195,3 +257,17 @@ def test_every_parameter_is_a_flag_documented_in_the_readme():
         flag = "--hybrid-" + f.name.replace("_", "-")
         assert flag in helptext, flag
         assert f"`{flag}" in readme, f"README.md does not list {flag}"
+
+
+@pytest.mark.parametrize("entry", [["launch.py"], ["-m", "tracker_proc"]])
+def test_a_bad_hybrid_flag_is_refused_before_anything_runs(entry, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, *entry, "--seq", str(tmp_path), "--tracker",
+                           "hybrid", "--hybrid-gate-window", "0"], cwd=root,
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "--hybrid-gate-window must be >= 1, got 0" in proc.stderr

@@ -5,6 +5,7 @@ from tools.synth import make_sequence
 from tracker_proc.motio import (
     MotFormatError,
     find_sequences,
+    load_detections,
     load_sequence,
     read_mot_file,
     write_results,
@@ -47,6 +48,24 @@ def test_load_sequence_and_unreadable_frame(tmp_path):
     assert find_sequences([tmp_path]) == [root]
     with pytest.raises(MotFormatError, match="no such folder"):
         find_sequences([tmp_path / "missing"])
+
+
+@pytest.mark.parametrize("scores,kept", [
+    (["0.9", "0.05", "-1", "1"], [0.9, 0.05, -1, 1]),  # probabilities, -1 meaning none
+    (["0.9", "0.05", "2.31", "-0.4"], [-1, -1, -1, -1]),  # raw scores: none of them used
+    (["-1", "-1", "-1", "-1"], [-1, -1, -1, -1]),
+])
+def test_scores_are_used_only_as_probabilities(tmp_path, scores, kept):
+    p = tmp_path / "det.txt"
+    p.write_text("".join(f"{f},-1,1,1,10,10,{s},-1,-1,-1\n" for f, s in enumerate(scores, 1)))
+    dets, skipped, notes = load_detections(p, None)
+    assert [dets[f][0, 4] for f in range(1, 5)] == kept and skipped == {}
+    if kept == [-1] * 4 and scores[0] != "-1":
+        assert notes == [f"{p}:3: score 2.31 is outside [0, 1] (2 such rows): the file's scores "
+                         "are not probabilities, so none is used (every detection counts as "
+                         "confident; rescale them to [0, 1] to use them)"]
+    else:
+        assert notes == []
 
 
 def test_write_results_is_sorted_and_formatted(tmp_path):

@@ -67,7 +67,7 @@ def test_motion_detector_finds_the_moving_figures(synth):
             assert len(dets) == 0  # the background model is still learning
             continue
         assert (dets[:, :2] >= 1).all() and (dets[:, 0] + dets[:, 2] <= W + 1).all()
-        assert ((dets[:, 4] > 0) & (dets[:, 4] <= 1)).all()
+        assert (dets[:, 4] == -1).all()  # a blob's fill is not a probability: no score
         g = gt[gt[:, 0] == f][:, 2:6]
         total += len(g)
         if len(g) and len(dets):
@@ -89,6 +89,7 @@ def test_hog_boxes_are_people_inside_the_window(synth):
     image = seq.read_frame(1)
     dets = seq.frame_detections(1)
     assert dets.shape[1] == 5 and image.shape == (H, W, 3)
+    assert (dets[:, 4] == -1).all()  # an SVM margin is not a probability: no score
 
 
 def test_torchvision_detector_without_weights_says_what_to_do(monkeypatch, tmp_path):

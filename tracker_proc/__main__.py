@@ -74,6 +74,15 @@ def tracker_config(args: argparse.Namespace) -> TrackerConfig | HybridConfig:
                            for f in dataclasses.fields(HybridConfig)})
 
 
+def check_tracker_args(args: argparse.Namespace) -> str | None:
+    """What is wrong with the ``--hybrid-*`` values, or None."""
+    try:
+        tracker_config(args)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def tracker_flags(args: argparse.Namespace) -> list[str]:
     """``--tracker`` and the ``--hybrid-*`` flags that differ from their defaults, as a command
     line (``launch.py`` hands them to the tracker process)."""
@@ -118,7 +127,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not args.seq and not args.video and args.camera is None:
         p.error("give --seq, --video or --camera")
-    if problem := check_video_args(args):
+    if problem := check_video_args(args) or check_tracker_args(args):
         p.error(problem)
     return args
 

@@ -39,6 +39,14 @@ class AppearanceMemory:
     def __len__(self) -> int:
         return len(self.patches)
 
+    def clear(self) -> None:
+        """Let go of the patches (each a view that holds its whole frame's patches) and the
+        descriptors: an ended track is matched with nothing again."""
+        self.patches.clear()
+        self._rows = np.zeros((0, 0), dtype=np.float32)
+        self._next = 0
+        self.template = np.zeros(0, dtype=np.float32)
+
     def add(self, patch: np.ndarray, descriptor: np.ndarray) -> None:
         d = unit(np.asarray(descriptor, dtype=np.float32))
         if not self._rows.size:
@@ -82,6 +90,7 @@ class AdaptiveGate:
     prior : float
         The gate until ``min_samples`` costs are known.
     min_samples : int
+        At most ``window``.
     floor, ceiling : float
         Bounds of the gate, so a window of near-identical costs cannot close it and a
         degenerate one cannot open it to everything.
@@ -89,7 +98,8 @@ class AdaptiveGate:
 
     def __init__(self, k: float = 3.0, window: int = 100, prior: float = 0.59,
                  min_samples: int = 20, floor: float = 0.05, ceiling: float = 0.9) -> None:
-        self.k, self.prior, self.min_samples = k, prior, min_samples
+        # A window shorter than min_samples would never fill enough to leave the prior.
+        self.k, self.prior, self.min_samples = k, prior, min(min_samples, window)
         self.floor, self.ceiling = floor, ceiling
         self.costs: deque[float] = deque(maxlen=window)
         self.value = prior

@@ -2,7 +2,9 @@
 
 Every detector is called on each frame in order, with the RGB uint8 image, and returns an
 ``(N, 5)`` float64 array of ``x, y, w, h, score`` with 1-based boxes, as
-:meth:`tracker_proc.motio.Sequence.frame_detections` does.
+:meth:`tracker_proc.motio.Sequence.frame_detections` does. A score is a probability or -1
+(none), as a ``det.txt`` is read (:func:`tracker_proc.motio.load_detections`): the hybrid
+tracker's thresholds are probabilities.
 
 ``motion``
     Background subtraction (OpenCV's MOG2) for a static camera: whatever moves and is at least
@@ -72,8 +74,9 @@ class MotionDetector:
     Foreground is MOG2's (OpenCV's defaults: 500 frames of history, variance threshold 16),
     shadows dropped; an opening removes speckle and a closing with a kernel a quarter of the
     smallest person wide joins a body's parts. Each connected blob at least ``min_person`` px tall
-    and 1/4 as wide as a standing person of its height is a box; its score is the fraction of
-    its box that is foreground.
+    and 1/4 as wide as a standing person of its height is a box. Its score is -1 (none): the
+    fraction of its box that is foreground says how compact the blob is, not how likely it is a
+    person, and read as a probability it would keep most blobs from starting a track.
 
     Parameters
     ----------
@@ -99,20 +102,17 @@ class MotionDetector:
         k = max(3, round(min_h * PERSON_ASPECT / 4) | 1)
         fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((k, k), np.uint8))
         n, _, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
-        boxes, scores = [], []
-        for x, y, w, h, area in stats[1:n]:
-            if h < min_h or w < min_h * PERSON_ASPECT / 4:
-                continue
-            boxes.append((x, y, w, h))
-            scores.append(area / float(w * h))
+        boxes = [(x, y, w, h) for x, y, w, h, _ in stats[1:n]
+                 if h >= min_h and w >= min_h * PERSON_ASPECT / 4]
         return _as_dets(np.asarray(boxes, dtype=np.float64).reshape(-1, 4),
-                        np.asarray(scores, dtype=np.float64))
+                        np.full(len(boxes), -1.0))
 
 
 class HogDetector:
     """OpenCV's HOG people detector (OpenCV 4 only), on a frame resized so that a person of
     ``min_person`` source pixels is 96 px tall (the window's person), boxes shrunk from the
-    window to the person inside it (16 px margins of 64x128) and scaled back.
+    window to the person inside it (16 px margins of 64x128) and scaled back. Scores are -1
+    (none): the SVM's margin is not a probability.
 
     Parameters
     ----------
@@ -136,7 +136,7 @@ class HogDetector:
         s = self.scale
         img = image if s == 1.0 else cv2.resize(image, None, fx=s, fy=s,
                                                 interpolation=cv2.INTER_LINEAR)
-        rects, weights = self._hog.detectMultiScale(
+        rects, _margins = self._hog.detectMultiScale(
             img, hitThreshold=HOG_HIT, winStride=HOG_STRIDE, padding=(0, 0),
             scale=HOG_SCALE_STEP, groupThreshold=HOG_GROUP)
         if len(rects) == 0:
@@ -145,7 +145,7 @@ class HogDetector:
         # The person is the window's central 32x96 of 64x128.
         boxes = np.stack([r[:, 0] + r[:, 2] / 4, r[:, 1] + r[:, 3] / 8,
                           r[:, 2] / 2, r[:, 3] * 0.75], axis=1) / s
-        return _as_dets(boxes, np.asarray(weights, dtype=np.float64).reshape(-1))
+        return _as_dets(boxes, np.full(len(boxes), -1.0))
 
 
 class TorchvisionDetector:

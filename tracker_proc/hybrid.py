@@ -8,17 +8,20 @@ Per frame, after every track's Kalman prediction:
 2. Confirmed tracks followed until the previous frame, still unmatched, and the detections
    left, confident or not: overlap only (as ByteTrack's second stage; a weak or occluded
    detection is better placed by motion than by its patch).
-3. *Tentative* tracks and the confident detections left: overlap and appearance.
+3. *Tentative* tracks and the confident detections left: overlap and appearance, motion-gated
+   as in stage 1.
 4. Unmatched tentative tracks end; unmatched confirmed ones coast on their motion model for up
    to ``max_lost_s`` seconds, in which stage 1 can re-identify them. Confident detections left
    start tentative tracks, confirmed after ``min_hits`` matches in a row.
 
 Detection scores outside ``[0, 1]`` (such as MOTChallenge's ``-1``) count as unknown and
-confident, so detectors without scores need no flag.
+confident, so detectors without scores need no flag; a detections file with any other score
+outside ``[0, 1]`` has all its scores read as unknown (:func:`tracker_proc.motio.load_detections`).
 """
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -132,6 +135,7 @@ class HybridTracker:
         self.ended: list[HybridTrack] = []
         self.last_costs = np.zeros(0)  # appearance cost of each match of the last update
         self._next_id = 1
+        self._done = 0  # the last frame update() finished: an interrupted one is not reported
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -181,7 +185,7 @@ class HybridTracker:
             if i not in matched:
                 track.misses += 1
                 if track.state == TENTATIVE or track.misses > self.max_lost:
-                    self.ended.append(track)
+                    self._end(track)
                     continue
             survivors.append(track)
         for d in left:
@@ -192,7 +196,16 @@ class HybridTracker:
             survivors.append(track)
             ids[d] = track.track_id
         self.live = survivors
+        self._done = frame
         return ids
+
+    def _end(self, track: HybridTrack) -> None:
+        """Keep a confirmed track for the results only, without its patches (the tracker's
+        memory would otherwise grow with every frame's patches); an unconfirmed one is never
+        reported, so nothing of it is kept."""
+        if track.state == CONFIRMED:
+            track.memory.clear()
+            self.ended.append(track)
 
     def _predict(self, frame: int) -> None:
         if not self.live:
@@ -232,6 +245,9 @@ class HybridTracker:
         else:
             cost = 1 - pairs.iou[block]
             limit = 1 - self.config.min_iou
+            # Gated before solving, so that a pair below it cannot take a track or a detection
+            # from a pair above it.
+            cost[cost > limit] = _INFEASIBLE
         found, un_t, un_d = min_cost_matching(cost, limit)
         return ([(tracks[r], dets[k]) for r, k in found], [tracks[r] for r in un_t],
                 [dets[k] for k in un_d])
@@ -294,23 +310,28 @@ class HybridTracker:
         """The frames and boxes a track reports: its matches, and with ``interpolate`` the
         frames it coasted through between two matches."""
         c = self.config
+        # Matches of the frames update() finished (one it was stopped in is not reported).
+        n = bisect.bisect_right(track.frames, self._done)
         if c.smooth:
             # The frames from the first match to the last (trailing coasting frames dropped).
-            hist = track.history[:len(track.history) - track.misses]
+            hist = [h for h in track.history if h[0] <= track.frames[n - 1]] if n else []
+            if not hist:
+                return [], []
             means, _ = self.motion.smooth(*(np.stack([h[i] for h in hist])
                                             for i in range(1, 5)))
             boxes = cxcywh_to_xywh(means[:, :4])
             matched = set(track.frames)
             keep = [k for k, h in enumerate(hist) if c.interpolate or h[0] in matched]
             return [hist[k][0] for k in keep], [boxes[k] for k in keep]
+        frames = track.frames[:n]
         if c.filtered_boxes:
             by_frame = {h[0]: h[3] for h in track.history}
-            src = [cxcywh_to_xywh(by_frame[f][:4])[0] for f in track.frames]
+            src = [cxcywh_to_xywh(by_frame[f][:4])[0] for f in frames]
         else:
-            src = track.boxes
+            src = track.boxes[:n]
         if c.interpolate:
-            return interpolate_gaps(track.frames, src, self.max_lost)
-        return track.frames, src
+            return interpolate_gaps(frames, src, self.max_lost)
+        return frames, src
 
 
 def interpolate_gaps(frames: list[int], boxes: list[np.ndarray], max_gap: int,

@@ -46,9 +46,12 @@ class ConstantVelocity:
     std_velocity : float
         Standard deviation of the velocities' random walk per frame, same units.
     frame_scale : float
-        Frames of the reference rate per frame of this sequence: the process noise of one
-        frame is that of ``frame_scale`` reference frames, since an object moves and turns
-        further between frames of a slower camera. The measurement noise does not change.
+        Frames of the reference rate per frame of this sequence (``k``): the process noise's
+        standard deviations are multiplied by ``k``, its variances by ``k**2``, since an object
+        moves and turns further between frames of a slower camera. This is a heuristic, not the
+        noise of ``k`` reference steps compounded (``sum F^j Q F^jT``, which grows position and
+        velocity variances by other factors); the README's frame-rate ablation measured it. The
+        measurement noise does not change.
 
     The defaults are DeepSORT's and BoT-SORT's (1/20 and 1/160, at 30 frames/s).
     """
