@@ -8,14 +8,16 @@ interleaved and repeated (this machine's speed drifts by up to 30% from minute t
 only medians of interleaved runs compare):
 
 - ``sequential``: the baseline, one process doing the same work in a plain loop (read, crop,
-  learn from the frame, swap in the newest weights, describe, associate), with every core;
+  describe, associate, learn from the frame with the same descriptors, swap in the newest
+  weights), with every core;
 - ``no-learning``, ``deterministic``, ``async``: ``launch.py`` in those modes;
 - ``async-stopped``: async mode with the learner SIGSTOPped once connected.
 
 Then, once: the CNN's patches/s and the time of one optimisation step, in float32 and in the
-precision ``auto`` picks, on one thread; with ``--quality`` (default) the exact float32 runs
-that the default path's MOTA and IDF1 are compared with. Prints one table and the machine's
-CPU; ``--json`` writes every figure.
+precision ``auto`` picks, on one thread and on every core, and from them the most two processes
+can gain over the sequential loop (:func:`ceiling`); with ``--quality`` (default) the exact
+float32 runs that the default path's MOTA and IDF1 are compared with. Prints one table and the
+machine's CPU; ``--json`` writes every figure.
 """
 
 from __future__ import annotations
@@ -60,9 +62,11 @@ def cpu_model() -> str:
 # Workers: run in a subprocess of their own (``--worker``), print one JSON line
 
 
-def worker_cnn(precision: str) -> dict:
-    """Patches/s of describing a frame-sized batch and seconds per optimisation step."""
+def worker_cnn(precision: str, threads: int = 1) -> dict:
+    """Patches/s of describing a frame-sized batch and seconds per optimisation step, on
+    ``threads`` threads (0: every core)."""
     import numpy as np
+    import torch
 
     from learner_proc.learner import OnlineLearner
     from learner_proc.triplets import Triplet
@@ -70,7 +74,7 @@ def worker_cnn(precision: str) -> dict:
     from shared.runtime import configure_torch
     from shared.weights import load_pretrained
 
-    configure_torch("cpu", 1, 0)
+    configure_torch("cpu", threads, 0, share=False)
     state = load_pretrained("alexnet3", log=lambda _m: None)
     patches = np.random.default_rng(0).integers(0, 256, (8, 227, 227, 3), dtype=np.uint8)
     model = for_inference(build_model("alexnet3", state), precision)
@@ -87,12 +91,16 @@ def worker_cnn(precision: str) -> dict:
     t0 = time.perf_counter()
     for _ in range(3):
         learner.train_step(batch)
-    return {"precision": precision, "patches_per_s": per_s,
+    return {"precision": precision, "threads": torch.get_num_threads(), "patches_per_s": per_s,
             "step_s": (time.perf_counter() - t0) / 3}
 
 
 def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> dict:
-    """The baseline: the whole method in one plain loop, weights swapped in as soon as made."""
+    """The baseline: the whole method in one plain loop, weights swapped in as soon as made.
+
+    Each frame is described once: the tracker and the learner hold the same weights at every
+    frame, so the learner takes the tracker's descriptors. Counts every patch the CNN
+    describes, for the ceiling :func:`ceiling` computes."""
     import numpy as np
 
     from learner_proc.learner import OnlineLearner
@@ -114,20 +122,29 @@ def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> d
     learner = OnlineLearner("alexnet3", state, LearnerConfig(), device, precision=precision)
     tracker = Tracker(TrackerConfig())
     n = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
+    described = patches_seen = 0
+
+    def describe(patches: np.ndarray) -> np.ndarray:
+        nonlocal described
+        described += len(patches)
+        return describer.describe(patches)
+
     t0 = time.perf_counter()
     for frame in range(1, n + 1):
         dets = seq.frame_detections(frame)
         patches, kept = crop_patches(seq.read_frame(frame), dets, 227)
         boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
-        learner.observe("seq", frame, patches)
+        patches_seen += len(patches)
+        descriptors = describe(patches)
+        tracker.update(frame, boxes, descriptors, patches)
+        learner.observe("seq", frame, patches, descriptors)
         if learner.version != describer.version:
             weights = learner.state()
             if describer.swap(weights, learner.version, state_digest(weights)):
-                tracker.redescribe(describer.describe)
-        tracker.update(frame, boxes, describer.describe(patches), patches)
+                tracker.redescribe(describe)
     seconds = time.perf_counter() - t0
     out: dict = {"fps": n / seconds, "frames": n, "steps": learner.batches,
-                 "precision": precision}
+                 "precision": precision, "patches": patches_seen, "described": described}
     if seq.gt_path is not None:
         gt = read_mot_file(seq.gt_path)
         with tempfile.TemporaryDirectory() as tmp:
@@ -203,6 +220,28 @@ def run_mode(mode: str, seq: Path, out: Path, max_frames: int | None) -> dict:
 # The table
 
 
+def ceiling(sequential: dict, one: dict, every: dict) -> dict:
+    """What the CNN's own speed allows two processes against the sequential loop.
+
+    From the sequential run's counts (patches of the frames, patches described, steps) and the
+    CNN's rates on one thread (``one``) and on every core (``every``): milliseconds of CNN work
+    a frame for one process on every core, and for the two processes (one thread each; the
+    learner describes every frame's patches again, the tracker what the loop describes) spread
+    perfectly over the cores. Their ratio is the most the parallel design can gain: only what
+    the cores lose when one process's threads share them.
+    """
+    n, cores = sequential["frames"], every["threads"]
+    steps = sequential["steps"] / n
+    seq_ms = 1000 * (sequential["described"] / n / every["patches_per_s"]
+                     + steps * every["step_s"])
+    two_ms = 1000 * ((sequential["described"] + sequential["patches"]) / n
+                     / one["patches_per_s"] + steps * one["step_s"]) / cores
+    return {"cores": cores, "sequential_ms": seq_ms, "two_process_ms": two_ms,
+            "ceiling": seq_ms / two_ms,
+            "describe_scaling": every["patches_per_s"] / one["patches_per_s"],
+            "step_scaling": one["step_s"] / every["step_s"]}
+
+
 def _median(values: list[float]) -> float:
     return statistics.median(values) if values else float("nan")
 
@@ -268,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         kind, *rest = args.worker
         if kind == "cnn":
-            result = worker_cnn(rest[0])
+            result = worker_cnn(rest[0], int(rest[1]))
         else:
             result = worker_sequential(rest[0], int(rest[1]) or None, rest[2])
         print(json.dumps(result))
@@ -293,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
             runs[mode].append(rep)
             print(f"  round {r + 1} {mode}: {rep['fps']:.2f} frames/s "
                   f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
-    cnn = {p: _worker("cnn", p) for p in dict.fromkeys(["fp32", precision])}
+    cnn = {(p, t): _worker("cnn", p, str(t)) for p in dict.fromkeys(["fp32", precision])
+           for t in (1, 0)}
     quality = {}
     if not args.no_quality and precision != "fp32":
         frames = ["--max-frames", str(args.max_frames)] if args.max_frames else []
@@ -306,10 +346,10 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(table(runs))
     print()
-    print("| CNN on one thread | patches/s (frames of 8) | one step of 60 patches, s |")
-    print("|---|---|---|")
-    for name, c in cnn.items():
-        print(f"| {name} | {c['patches_per_s']:.0f} | {c['step_s']:.2f} |")
+    print("| CNN | threads | patches/s (frames of 8) | one step of 60 patches, s |")
+    print("|---|---|---|---|")
+    for (name, _), c in cnn.items():
+        print(f"| {name} | {c['threads']} | {c['patches_per_s']:.0f} | {c['step_s']:.2f} |")
     print()
     det = runs.get("deterministic")
     if det:
@@ -324,6 +364,13 @@ def main(argv: list[str] | None = None) -> int:
             ratio = _median([r["fps"] for r in det]) / _median([r["fps"] for r in
                                                                  runs["sequential"]])
             print(f"deterministic / sequential: {ratio:.2f}x")
+            c = ceiling(runs["sequential"][-1], cnn[(precision, 1)], cnn[(precision, 0)])
+            print(f"the CNN's work a frame (the sequential run's counts at the rates above): "
+                  f"one process on {c['cores']} threads {c['sequential_ms']:.0f} ms; two "
+                  f"processes on one thread each, the learner describing every frame again, "
+                  f"spread perfectly over the cores {c['two_process_ms']:.0f} ms: a ceiling of "
+                  f"{c['ceiling']:.2f}x (from 1 to {c['cores']} threads describing scales "
+                  f"{c['describe_scaling']:.2f}x, a step {c['step_scaling']:.2f}x)")
     for mode, rep in quality.items():
         fast = (runs.get(mode) or [None])[-1]
         if fast and fast.get("metrics") and rep.get("metrics"):
@@ -333,7 +380,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"cpu": cpu_model(), "precision": precision,
-                                         "runs": runs, "cnn": cnn}, indent=1) + "\n")
+                                         "runs": runs, "cnn": list(cnn.values())}, indent=1)
+                             + "\n")
     return 0
 
 

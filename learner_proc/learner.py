@@ -128,12 +128,15 @@ class OnlineLearner:
         self.model.eval()
         return describe(self.model, patches, self.device, precision=self.precision)
 
-    def observe(self, stream: str, frame: int, patches: np.ndarray) -> StepReport:
+    def observe(self, stream: str, frame: int, patches: np.ndarray,
+                descriptors: np.ndarray | None = None) -> StepReport:
         """Take in one frame of one stream; maybe take an optimisation step.
 
         A frame number that does not follow the stream's previous one (frames dropped upstream)
         breaks every buffer of that stream, since mutual nearest neighbours across a gap are not
-        the same evidence.
+        the same evidence. ``descriptors``: the patches' descriptors under the current weights,
+        where the caller has them already (a single-process loop that just described the frame
+        with them); otherwise they are computed here.
         """
         st = self.stream(stream)
         if st.last_frame is not None and frame != st.last_frame + 1:
@@ -144,9 +147,10 @@ class OnlineLearner:
         if len(patches) == 0:
             st.buffers = []
             return StepReport(0, False)
-        t0 = time.perf_counter()
-        descriptors = self.describe(patches)
-        st.describe_s += time.perf_counter() - t0
+        if descriptors is None:
+            t0 = time.perf_counter()
+            descriptors = self.describe(patches)
+            st.describe_s += time.perf_counter() - t0
         st.buffers, newest = update_buffers(st.buffers, descriptors, patches, frame,
                                             self.config.buffer_length)
         mined = mine_triplets(st.buffers, newest, descriptors, patches,

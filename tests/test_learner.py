@@ -36,6 +36,22 @@ def test_one_step_per_20_triplets_and_leftovers_wait(pretrained):
     assert state_digest(learner.state()) != before
 
 
+def test_descriptors_given_are_used_as_if_computed(pretrained):
+    """A caller that described the frame with the current weights may hand the descriptors in:
+    the same buffers, triplets and steps as describing here, and no describing is done."""
+    config = LearnerConfig(buffer_length=3, batch_size=4)
+    own, given = OnlineLearner("alexnet3", pretrained, config), OnlineLearner("alexnet3",
+                                                                               pretrained, config)
+    for f, p in enumerate(frames(6, 3), start=1):
+        d = given.describe(p)  # before this frame's step, as the caller would have them
+        a = own.observe("s", f, p)
+        b = given.observe("s", f, p, descriptors=d)
+        assert (a.triplets, a.trained) == (b.triplets, b.trained)
+    assert own.batches == given.batches == 3
+    assert state_digest(own.state()) == state_digest(given.state())
+    assert given.streams["s"].describe_s == 0 < own.streams["s"].describe_s
+
+
 def test_reset_restores_pretrained_and_bumps_version(pretrained):
     learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=2, batch_size=2))
     for f, p in enumerate(frames(3, 2), start=1):
