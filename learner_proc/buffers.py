@@ -8,7 +8,8 @@ the buffers feed the self-labelling, so precision matters more than recall.
 
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,3 +84,34 @@ def update_buffers(buffers: list[Buffer], descriptors: np.ndarray, patches: np.n
             kept.append(Buffer.start(patches[d], descriptors[d], frame, maxlen))
             newest.append(d)
     return kept, newest
+
+
+def update_track_buffers(tracks: OrderedDict[int, deque], labels: Sequence[int],
+                         patches: np.ndarray, maxlen: int, capacity: int,
+                         ) -> list[tuple[deque, int]]:
+    """Append each patch the tracker labelled (identity > 0) to its identity's buffer.
+
+    The tracker's identities bridge what mutual nearest neighbours cannot: a missed detection
+    or an occlusion breaks a selective buffer, not a track. Patches are copied (a patch is a
+    view of its whole frame's array). Buffers are kept most recently labelled last, and the
+    least recently labelled beyond ``capacity`` are forgotten (ended tracks are never told).
+
+    Returns
+    -------
+    list of (buffer, index) : every buffer that holds ``maxlen`` patches after this frame, with
+        the index of the patch it now ends with; an identity given twice counts once.
+    """
+    full: list[tuple[deque, int]] = []
+    seen: set[int] = set()
+    for i, k in enumerate(labels):
+        if k == 0 or k in seen:
+            continue
+        seen.add(k)
+        buf = tracks.pop(k, None) or deque(maxlen=maxlen)
+        buf.append(patches[i].copy())
+        tracks[k] = buf
+        if len(buf) == maxlen:
+            full.append((buf, i))
+    while len(tracks) > capacity:
+        tracks.popitem(last=False)
+    return full

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections import OrderedDict, deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from learner_proc.buffers import Buffer, update_buffers
+from learner_proc.buffers import Buffer, update_buffers, update_track_buffers
 from learner_proc.loss import cosine_triplet_loss
-from learner_proc.triplets import Triplet, mine_triplets
+from learner_proc.triplets import Triplet, mine_labelled_triplets, mine_triplets
 from shared.archs import arch_spec
 from shared.config import LearnerConfig
 from shared.models import (
@@ -24,6 +25,8 @@ from shared.models import (
     to_input,
 )
 
+TRACK_BUFFERS = 64  # identities a stream's self-labelling remembers, the least recent forgotten
+
 
 @dataclass
 class StreamState:
@@ -34,6 +37,11 @@ class StreamState:
     frames: int = 0
     triplets: int = 0
     gaps: int = 0
+    # Self-labelling from the tracker's identities (OnlineLearner.label): a buffer per
+    # identity, and the last frame observed, whose labels come with the next frame.
+    tracks: OrderedDict[int, deque] = field(default_factory=OrderedDict)
+    last: tuple[int, np.ndarray, np.ndarray, set[int]] | None = field(default=None, repr=False)
+    labelled: int = 0  # triplets of the tracker's identities (counted in triplets too)
     # Wall time of this stream's work (for the log; never sent, so replays stay exact).
     describe_s: float = 0.0
     train_s: float = 0.0
@@ -102,7 +110,7 @@ class OnlineLearner:
         self.pending: list[Triplet] = []
         self.rng = np.random.default_rng(self.config.seed)
         for state in self.streams.values():
-            state.buffers = []
+            state.buffers, state.tracks, state.last = [], OrderedDict(), None
         if bump:
             self.version += 1
 
@@ -144,6 +152,7 @@ class OnlineLearner:
             st.gaps += 1
         st.last_frame = frame
         st.frames += 1
+        st.last = None
         if len(patches) == 0:
             st.buffers = []
             return StepReport(0, False)
@@ -156,6 +165,8 @@ class OnlineLearner:
         mined = mine_triplets(st.buffers, newest, descriptors, patches,
                               easy_positives=self.config.easy_positives,
                               random_negatives=self.config.random_negatives, rng=self.rng)
+        st.last = (frame, patches, descriptors,
+                   {p for b, p in zip(st.buffers, newest, strict=True) if b.full})
         st.triplets += len(mined)
         if not self.learn:
             return StepReport(len(mined), False)
@@ -175,6 +186,33 @@ class OnlineLearner:
             st.steps += 1
             trained = True
         return StepReport(len(mined), trained, loss, skipped)
+
+    def label(self, stream: str, frame: int, labels: Sequence[int]) -> int:
+        """Self-label triplets from the tracker's identities of the patches of ``frame``, the
+        frame last observed on ``stream`` (labels of any other frame are stale: ignored).
+
+        Each identity keeps a buffer of its last ``buffer_length`` patches
+        (:func:`~learner_proc.buffers.update_track_buffers`); a full one gives a triplet by
+        the paper's rule (:func:`~learner_proc.triplets.mine_labelled_triplets`), unless a
+        selective buffer made one of the same positive. The triplets join the pending batch;
+        the next :meth:`observe` steps when it is full. Returns how many were mined.
+        """
+        st = self.stream(stream)
+        if st.last is None or st.last[0] != frame:
+            return 0
+        _, patches, descriptors, used = st.last
+        if len(labels) != len(patches):
+            raise ValueError(f"{len(labels)} labels for the {len(patches)} patches of frame "
+                             f"{frame}")
+        st.last = None  # labelled once
+        full = update_track_buffers(st.tracks, labels, patches, self.config.buffer_length,
+                                    TRACK_BUFFERS)
+        mined = mine_labelled_triplets(full, descriptors, patches, used)
+        st.triplets += len(mined)
+        st.labelled += len(mined)
+        if self.learn:
+            self.pending.extend(mined)
+        return len(mined)
 
     def train_step(self, batch: list[Triplet]) -> float | None:
         """One Adam step on the mean cosine triplet loss of ``batch``; returns the loss, or None

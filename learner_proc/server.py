@@ -380,6 +380,12 @@ class LearnerServer:
         if msg.frame <= s.last_frame:
             raise P.ProtocolError(f"frame: frame {msg.frame} does not follow frame {s.last_frame}")
         self._check_patches(msg.patches, "frame")
+        if s.hello.learn and msg.labels is not None:
+            try:
+                self.learner.label(s.hello.stream, msg.labels_frame, msg.labels)
+            except ValueError as exc:
+                raise P.ProtocolError(f"frame: labels of frame {msg.labels_frame}: "
+                                      f"{exc}") from None
         s.last_frame = msg.frame
         if s.hello.learn:
             report = self.learner.observe(s.hello.stream, msg.frame, msg.patches)
@@ -412,7 +418,9 @@ class LearnerServer:
                                       triplets=st.triplets, batches=len(losses),
                                       model_version=self.learner.version, losses=losses,
                                       skipped=self.learner.skipped - s.skip_mark))
-        self.log(f"{s.hello.stream}/{msg.seq}: {st.frames} frames, {st.triplets} triplets, "
+        labelled = f" ({st.labelled} of the tracker's identities)" if st.labelled else ""
+        self.log(f"{s.hello.stream}/{msg.seq}: {st.frames} frames, {st.triplets} triplets"
+                 f"{labelled}, "
                  f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}; "
                  f"describe {1000 * st.describe_s / max(st.frames, 1):.1f} ms/frame, "
                  f"train {1000 * st.train_s / max(st.steps, 1):.0f} ms/step "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,7 +53,28 @@ def mine_triplets(buffers: list[Buffer], newest: list[int], descriptors: np.ndar
         else:
             if dist is None:
                 dist = cosine_distance_np(descriptors)
-            neg = others[int(np.argmin(dist[pos, others]))]
+            neg = _nearest(dist, pos, others)
         anchor = buf.patches[-2] if easy_positives else buf.patches[0]
         triplets.append(Triplet(anchor, patches[pos], patches[neg]))
     return triplets
+
+
+def mine_labelled_triplets(full: list[tuple[deque, int]], descriptors: np.ndarray,
+                           patches: np.ndarray, exclude: set[int]) -> list[Triplet]:
+    """One triplet per full track buffer (:func:`~learner_proc.buffers.update_track_buffers`),
+    by the paper's rule: anchor its oldest patch, positive its newest, negative the positive
+    frame's other detection nearest the positive. Positives in ``exclude`` (those a selective
+    buffer already made a triplet of this frame) give none, so no pair is learned twice."""
+    n = len(descriptors)
+    full = [(buf, pos) for buf, pos in full if pos not in exclude]
+    if n < 2 or not full:
+        return []
+    dist = cosine_distance_np(descriptors)
+    return [Triplet(buf[0], patches[pos], patches[_nearest(dist, pos, [i for i in range(n)
+                                                                       if i != pos])])
+            for buf, pos in full]
+
+
+def _nearest(dist: np.ndarray, pos: int, others: list[int]) -> int:
+    """The detection of ``others`` nearest to ``pos`` (the lowest index on a tie)."""
+    return others[int(np.argmin(dist[pos, others]))]

@@ -85,6 +85,9 @@ class HybridConfig:
     interpolate: bool = field(default=True, metadata={
         "help": "report the frames a re-identified track coasted through (smoothed, else "
                 "linear), in the results file only: never used to associate"})
+    label_tracks: bool = field(default=False, metadata={
+        "help": "tell the learner which confirmed track each patch belongs to, so that it "
+                "self-labels triplets across the gaps that break its own buffers"})
 
     def __post_init__(self) -> None:
         """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""

@@ -92,6 +92,9 @@ class Frame:
 
     ``patches`` is ``(N, S, S, 3)`` uint8 RGB, travelling as one raw buffer; ``boxes`` is
     ``(N, 4)`` ``x, y, w, h`` in 1-based pixels of the source frame (informational).
+    ``labels`` (optional): the tracker's identities for the patches of frame ``labels_frame``,
+    the frame it sent before this one (known only once that frame was associated), one int per
+    patch, 0 for none; the learner may self-label triplets from them (docs/PROTOCOL.md §4).
     """
 
     TYPE: ClassVar[str] = "frame"
@@ -100,6 +103,8 @@ class Frame:
     frame: int
     boxes: np.ndarray = field(repr=False)
     patches: np.ndarray = field(repr=False)
+    labels_frame: int = 0
+    labels: tuple[int, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -244,8 +249,10 @@ def encode(msg: Message) -> list[Part]:
         patches = _le(msg.patches, "u1")
         boxes = np.asarray(msg.boxes, dtype=np.float64).reshape(-1, 4)
         n, s = (patches.shape[0], patches.shape[1]) if patches.ndim == 4 else (0, 0)
+        extra = {} if msg.labels is None else {"labels_frame": int(msg.labels_frame),
+                                               "labels": [int(i) for i in msg.labels]}
         head = _header(msg, stream=msg.stream, seq=msg.seq, frame=int(msg.frame), count=int(n),
-                       patch_size=int(s), boxes=boxes.ravel().tolist())
+                       patch_size=int(s), boxes=boxes.ravel().tolist(), **extra)
         return [head, patches]
     if isinstance(msg, Describe):
         patches = _le(msg.patches, "u1")
@@ -348,6 +355,18 @@ def _patches(h: Mapping[str, Any], parts: Sequence[Part]) -> np.ndarray:
     if count and not side:
         raise ProtocolError(f"{h['type']}: patch_size must be positive")
     return np.frombuffer(buf, dtype=np.uint8).reshape(count, side, side, 3)
+
+
+def _int_list(h: Mapping[str, Any], key: str, upper: int) -> list[int]:
+    """A list of at most ``upper`` ints in ``0..2**53``."""
+    values = _get(h, key, list)
+    if len(values) > upper:
+        raise ProtocolError(f"{h['type']}: field '{key}' holds {len(values)} values, at most "
+                            f"{upper}")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 2**53
+               for v in values):
+        raise ProtocolError(f"{h['type']}: field '{key}' must hold ints in 0..2**53 only")
+    return values
 
 
 def _float_list(h: Mapping[str, Any], key: str, length: int) -> np.ndarray:
@@ -483,8 +502,17 @@ def decode(parts: Sequence[Part]) -> Message:
     if kind == "frame":
         patches = _patches(h, rest)
         boxes = _float_list(h, "boxes", 4 * patches.shape[0]).reshape(-1, 4)
-        return Frame(stream=_name(h, "stream"), seq=_name(h, "seq"),
-                     frame=_nonneg(h, "frame", lower=1), boxes=boxes, patches=patches)
+        frame = _nonneg(h, "frame", lower=1)
+        labels = None
+        if "labels" in h:
+            labels = tuple(_int_list(h, "labels", upper=MAX_PATCHES))
+            if _nonneg(h, "labels_frame", lower=1) >= frame:
+                raise ProtocolError(f"frame: labels_frame {h['labels_frame']} is not before "
+                                    f"frame {frame}")
+        return Frame(stream=_name(h, "stream"), seq=_name(h, "seq"), frame=frame, boxes=boxes,
+                     patches=patches,
+                     labels_frame=h["labels_frame"] if labels is not None else 0,
+                     labels=labels)
     if kind == "ack":
         return Ack(stream=_name(h, "stream"), seq=_name(h, "seq"), frame=_nonneg(h, "frame"),
                    model_version=_nonneg(h, "model_version"))

@@ -140,6 +140,19 @@ def test_a_frame_whose_update_was_stopped_is_not_reported(smooth, monkeypatch):
     assert sorted({r[0] for r in tr.results()}) == [1, 2, 3, 4, 5]
 
 
+def test_labels_name_confirmed_tracks_only_and_not_weak_detections():
+    tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
+    labels = []
+    for f in (1, 2, 3):
+        _frame(tr, f, [(0, 100 + 2 * f, 50)])
+        labels.append(tr.last_labels)
+    assert labels == [[0], [0], [1]]  # tentative, tentative, confirmed by this match
+    _frame(tr, 4, [(0, 108, 50), (1, 300, 50)], scores=[0.3, 0.9])
+    assert tr.last_labels == [0, 0]  # weak (only placed the box); a new, tentative track
+    _frame(tr, 5, [(0, 110, 50)])
+    assert tr.last_labels == [1]
+
+
 def test_the_overlap_only_stage_gates_before_solving():
     """Weak detections X, Y (stage 2 only) against tracks A, B: IoU A-X 0.38, B-X 0.74, B-Y 0.36,
     A-Y 0. Solved with A-Y still feasible, B takes X and A-Y is discarded afterwards, so A and Y

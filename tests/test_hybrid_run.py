@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -24,13 +25,14 @@ HIDDEN = range(20, 28)  # frames in which one object gets no detection: 8 > the 
 pytestmark = pytest.mark.slow
 
 
-def _run(*args: str, launcher: str = "tracker_proc") -> None:
+def _run(*args: str, launcher: str = "tracker_proc") -> subprocess.CompletedProcess:
     cmd = ([sys.executable, "-m", "tracker_proc"] if launcher == "tracker_proc"
            else [sys.executable, str(ROOT / "launch.py")])
     proc = subprocess.run([*cmd, "--precision", "fp32", "--threads", "1", *args],
                           env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
 
 
 @pytest.fixture(scope="module")
@@ -89,3 +91,18 @@ def test_hybrid_learns_swaps_and_is_deterministic(occluded, tmp_path):
     assert report["swaps"] and report["swaps"][-1]["version"] > 0  # learned weights in use
     assert report["stage_ms"]["redescribe"] > 0
     assert ((outs[0] / f"{NAME}.txt").read_bytes() == (outs[1] / f"{NAME}.txt").read_bytes())
+
+
+def test_the_learner_self_labels_from_confirmed_tracks(occluded, tmp_path):
+    """--hybrid-label-tracks: the tracker sends its identities with the next frame, and the
+    learner makes triplets of them where its own buffers broke (the occlusion), deterministic
+    as any run."""
+    seq, _ = occluded
+    outs = [tmp_path / "a", tmp_path / "b"]
+    logs = [_run("--seq", str(seq), "--out", str(out), "--tracker", "hybrid",
+                 "--hybrid-label-tracks", launcher="launch").stderr for out in outs]
+    labelled = re.search(r"(\d+) triplets \((\d+) of the tracker's identities\)", logs[0])
+    assert labelled and int(labelled[2]) > 0, logs[0][-2000:]
+    assert ((outs[0] / f"{NAME}.txt").read_bytes() == (outs[1] / f"{NAME}.txt").read_bytes())
+    plain = json.loads((tmp_path / "a" / f"{NAME}.run.json").read_text())
+    assert plain["learner"]["triplets"] == int(labelled[1])

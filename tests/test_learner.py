@@ -52,6 +52,35 @@ def test_descriptors_given_are_used_as_if_computed(pretrained):
     assert given.streams["s"].describe_s == 0 < own.streams["s"].describe_s
 
 
+def test_the_trackers_identities_label_triplets_across_gaps(pretrained):
+    """Frames 1, 3, 5: every gap breaks the selective buffers, which never fill, but the
+    tracker's identities do: at the third labelled frame each identity's buffer is full."""
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=3, batch_size=4))
+    gen = frames(3, 3)
+    mined = []
+    for f in (1, 3, 5):
+        assert learner.observe("s", f, next(gen)).triplets == 0
+        mined.append(learner.label("s", f, [7, 0, 9]))
+    assert mined == [0, 0, 2] and len(learner.pending) == 2  # identity 0 is none
+    st = learner.streams["s"]
+    assert st.labelled == st.triplets == 2 and list(st.tracks) == [7, 9]
+    assert learner.label("s", 5, [7, 0, 9]) == 0  # labelled once
+    assert learner.label("s", 3, [7, 0, 9]) == 0  # not the frame observed last: stale
+    learner.observe("s", 6, next(frames(1, 3, seed=1)))
+    with pytest.raises(ValueError, match="2 labels for the 3 patches of frame 6"):
+        learner.label("s", 6, [7, 9])
+
+
+def test_labels_add_no_triplet_a_selective_buffer_already_made(pretrained):
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=3, batch_size=99))
+    own = []
+    for f, p in enumerate(frames(5, 3), start=1):
+        own.append(learner.observe("s", f, p).triplets)
+        assert learner.label("s", f, [1, 2, 3]) == 0
+    assert own == [0, 0, 3, 3, 3]  # the same positives the identities' buffers would give
+    assert learner.streams["s"].labelled == 0 and len(learner.streams["s"].tracks) == 3
+
+
 def test_reset_restores_pretrained_and_bumps_version(pretrained):
     learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=2, batch_size=2))
     for f, p in enumerate(frames(3, 2), start=1):

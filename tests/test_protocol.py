@@ -24,6 +24,19 @@ def test_frame_roundtrip_is_raw_uint8_buffer():
     assert out.frame == 7 and out.stream == "s" and out.seq == "q"
     np.testing.assert_array_equal(out.patches, patches)
     np.testing.assert_allclose(out.boxes, boxes)
+    assert out.labels is None and "labels" not in msgpack.unpackb(parts[0])  # optional
+
+
+def test_frame_labels_roundtrip():
+    patches = np.zeros((2, 4, 4, 3), np.uint8)
+    msg = P.Frame(stream="s", seq="q", frame=7, boxes=np.zeros((2, 4)), patches=patches,
+                  labels_frame=6, labels=(3, 0, 12))
+    out = roundtrip(msg)
+    assert out.labels == (3, 0, 12) and out.labels_frame == 6
+    head, _ = P.encode(P.Frame(stream="s", seq="q", frame=2, boxes=np.zeros((0, 4)),
+                               patches=np.zeros((0, 4, 4, 3), np.uint8), labels_frame=1,
+                               labels=()))
+    assert P.decode([head, b""]).labels == ()  # a frame of no patches: none to label
 
 
 def test_weights_roundtrip_checks_digest():
@@ -96,6 +109,16 @@ def header(**fields):
              boxes=[0, 0, 1, float("nan")]), b"x" * 12], "non-finite"),
     ([header(type="frame", stream="s", seq="q", frame=1, count=9999, patch_size=2,
              boxes=[])], "count"),
+    ([header(type="frame", stream="s", seq="q", frame=3, count=0, patch_size=0, boxes=[],
+             labels=[1, -2], labels_frame=2), b""], "ints in 0..2"),
+    ([header(type="frame", stream="s", seq="q", frame=3, count=0, patch_size=0, boxes=[],
+             labels=[True], labels_frame=2), b""], "ints in 0..2"),
+    ([header(type="frame", stream="s", seq="q", frame=3, count=0, patch_size=0, boxes=[],
+             labels=[1], labels_frame=3), b""], "labels_frame 3 is not before frame 3"),
+    ([header(type="frame", stream="s", seq="q", frame=3, count=0, patch_size=0, boxes=[],
+             labels=[1]), b""], "missing field 'labels_frame'"),
+    ([header(type="frame", stream="s", seq="q", frame=3, count=0, patch_size=0, boxes=[],
+             labels=[0] * 513, labels_frame=2), b""], "at most 512"),
     ([header(type="bye", stream="s"), b"extra"], "no buffers"),
     ([header(type="bye", stream="")], "characters"),
     ([header(type="weights", model="a", version=1, digest="x", frame=0,

@@ -197,6 +197,24 @@ def test_frame_zero_is_bad_message_and_a_repeated_number_bad_call(srv):
     expect_error(srv, sock, empty_frame(name, "q", 1), "bad_call", "frame")
 
 
+def test_labels_of_the_wrong_count_are_bad_call_and_change_nothing(srv):
+    sock, name = srv.session(seq="q")
+    patches = np.full((2, SIDE, SIDE, 3), 9, np.uint8)
+    ack = srv.ask(sock, P.encode(P.Frame(stream=name, seq="q", frame=1, boxes=np.zeros((2, 4)),
+                                         patches=patches)))
+    assert isinstance(ack, P.Ack), ack
+
+    def frame2(labels):
+        return P.encode(P.Frame(stream=name, seq="q", frame=2, boxes=np.zeros((2, 4)),
+                                patches=patches, labels_frame=1, labels=labels))
+
+    reply = expect_error(srv, sock, frame2((4,)), "bad_call", "frame")
+    assert "labels of frame 1: 1 labels for the 2 patches of frame 1" in reply.message
+    ack = srv.ask(sock, frame2((4, 5)))  # the same frame, well labelled, is taken
+    assert isinstance(ack, P.Ack) and ack.frame == 2, ack
+    assert list(srv.learner.streams[name].tracks) == [4, 5]
+
+
 def test_negative_box_values_are_accepted(srv):
     sock, name = srv.session(seq="q")
     patches = np.full((1, SIDE, SIDE, 3), 9, np.uint8)

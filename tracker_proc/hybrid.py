@@ -134,6 +134,9 @@ class HybridTracker:
         self.live: list[HybridTrack] = []
         self.ended: list[HybridTrack] = []
         self.last_costs = np.zeros(0)  # appearance cost of each match of the last update
+        # Per detection of the last update: the id of the confirmed track it was matched to,
+        # when it entered the track's memory (not weak), else 0 (what the learner may label).
+        self.last_labels: list[int] = []
         self._next_id = 1
         self._done = 0  # the last frame update() finished: an interrupted one is not reported
 
@@ -174,11 +177,16 @@ class HybridTracker:
                                if self.live[t].hits >= c.min_hits
                                and pairs.iou[t, d] >= c.vouch_iou])
         ids = [0] * n
+        labels = [0] * n
         for t, d in matches:
             # Weak detections place the box but do not enter the appearance memory.
-            self._hit(self.live[t], frame, boxes[d], descriptors[d], patches[d],
+            track = self.live[t]
+            self._hit(track, frame, boxes[d], descriptors[d], patches[d],
                       remember=d not in weak_set)
-            ids[d] = self.live[t].track_id
+            ids[d] = track.track_id
+            if track.state == CONFIRMED and d not in weak_set:
+                labels[d] = track.track_id
+        self.last_labels = labels
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):

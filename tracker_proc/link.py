@@ -65,6 +65,8 @@ QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dro
 HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
 LOSS_GRACE_MS = 100  # on a loss, messages already arriving on the data connection are taken in
 
+Labels = tuple[int, list[int]]  # (frame, the tracker's identity of each of its patches; 0: none)
+
 
 class LearnerError(RuntimeError):
     """The learner refused a message, went silent, or answered out of protocol."""
@@ -237,7 +239,7 @@ class LearnerLink:
         self._last_ack = -1  # the highest frame of this sequence acknowledged (0: seq_start)
         # Deterministic mode: frames sent and not yet acknowledged, to resend to a restarted
         # learner; at most lag + 1, since the tracker waits for the ack of frame f - lag.
-        self._unacked: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._unacked: dict[int, tuple[np.ndarray, np.ndarray, Labels | None]] = {}
         self._gave_up = False  # deterministic: this sequence's one reconnection wait failed
         self._fresh = False  # connections opened since the loss, not yet used
         self._stale = False  # the version numbers in use are an earlier learner's
@@ -478,9 +480,7 @@ class LearnerLink:
                     self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start",
                                _Wait(max(deadline - time.monotonic(), 1.0), required=True))
                     for f in resend:  # the frames the lost learner never acknowledged
-                        boxes, patches = self._unacked[f]
-                        self._send(P.Frame(stream=self.hello.stream, seq=self.seq, frame=f,
-                                           boxes=boxes, patches=patches))
+                        self._send(self._frame_message(f, *self._unacked[f]))
                         self.stats.resent += 1
         except LearnerLost:
             self._give_up("the restarted learner was lost during the handshake")
@@ -559,16 +559,19 @@ class LearnerLink:
         except LearnerLost:
             pass
 
-    def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray) -> bool:
+    def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray,
+                   labels: Labels | None = None) -> bool:
         """Stream one frame's patches; returns False when it was dropped (async mode, a full
-        queue; any mode, the learner lost)."""
+        queue; any mode, the learner lost). ``labels``: ``(frame, ids)``, the tracker's
+        identities of an earlier frame's patches (:class:`shared.protocol.Frame`)."""
         self.frame = frame
         if self.policy.reconnect_blocking and self.reconnect_wait and not self._gave_up:
-            self._unacked[frame] = (boxes, patches)  # until acknowledged (a restart resends)
+            # Until acknowledged (a restart resends).
+            self._unacked[frame] = (boxes, patches, labels)
         try:
             ok = not self._offline and self._send(
-                P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame, boxes=boxes,
-                        patches=patches), block=self.policy.blocking_sends)
+                self._frame_message(frame, boxes, patches, labels),
+                block=self.policy.blocking_sends)
         except LearnerLost:
             ok = False
         if ok:
@@ -576,6 +579,12 @@ class LearnerLink:
         else:
             self.stats.dropped += 1
         return ok
+
+    def _frame_message(self, frame: int, boxes: np.ndarray, patches: np.ndarray,
+                       labels: Labels | None) -> P.Frame:
+        return P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame, boxes=boxes,
+                       patches=patches, labels_frame=labels[0] if labels else 0,
+                       labels=tuple(labels[1]) if labels else None)
 
     def weights_due(self, frame: int) -> P.Weights | None:
         """The weights to use from frame ``frame`` on, or None to keep the current ones.

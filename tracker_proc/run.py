@@ -132,6 +132,10 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     detect = (lambda: watch("detect")) if getattr(seq, "detects", False) \
         else contextlib.nullcontext
     base_version = None  # the weights of the sequence's reset: steps are counted from them
+    # The identities of a frame's patches are known once it is associated, after it was sent:
+    # they go with the next frame sent (--hybrid-label-tracks).
+    label_tracks = getattr(config, "label_tracks", False)
+    labels = None
     start = time.perf_counter()
     try:
         # disable=None: a bar on a terminal, silence in logs and pipes.
@@ -165,7 +169,7 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
             swapped = False
             if link:
                 with watch("wire"):
-                    link.send_frame(frame, boxes, patches)
+                    sent = link.send_frame(frame, boxes, patches, labels)
                 with watch("learner_wait"):  # deterministic: the ack of frame - lag
                     weights = link.weights_due(frame)
                 if weights is not None:
@@ -187,6 +191,8 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                 descriptors = describer.describe(patches)
             with watch("associate"):
                 ids = tracker.update(frame, boxes, descriptors, patches, scores)
+            if link and label_tracks:
+                labels = (frame, tracker.last_labels) if sent else None
             report.frames = frame
             steps = 0 if base_version is None else describer.version - base_version
             fps = frame / max(time.perf_counter() - start, 1e-9)
