@@ -94,7 +94,8 @@ def update_track_buffers(tracks: OrderedDict[int, deque], labels: Sequence[int],
     The tracker's identities bridge what mutual nearest neighbours cannot: a missed detection
     or an occlusion breaks a selective buffer, not a track. Patches are copied (a patch is a
     view of its whole frame's array). Buffers are kept most recently labelled last, and the
-    least recently labelled beyond ``capacity`` are forgotten (ended tracks are never told).
+    least recently labelled beyond ``capacity`` are forgotten (ended tracks are never told), but
+    never one labelled in this frame: a crowd of more than ``capacity`` keeps them all.
 
     Returns
     -------
@@ -112,6 +113,9 @@ def update_track_buffers(tracks: OrderedDict[int, deque], labels: Sequence[int],
         tracks[k] = buf
         if len(buf) == maxlen:
             full.append((buf, i))
-    while len(tracks) > capacity:
-        tracks.popitem(last=False)
+    for k in list(tracks):  # least recently labelled first
+        if len(tracks) <= capacity:
+            break
+        if k not in seen:
+            del tracks[k]
     return full

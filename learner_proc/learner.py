@@ -42,6 +42,10 @@ class StreamState:
     tracks: OrderedDict[int, deque] = field(default_factory=OrderedDict)
     last: tuple[int, np.ndarray, np.ndarray, set[int]] | None = field(default=None, repr=False)
     labelled: int = 0  # triplets of the tracker's identities (counted in triplets too)
+    def forget(self) -> None:
+        """Drop what was learned from the stream's frames so far: buffers and identities."""
+        self.buffers, self.tracks, self.last = [], OrderedDict(), None
+
     # Wall time of this stream's work (for the log; never sent, so replays stay exact).
     describe_s: float = 0.0
     train_s: float = 0.0
@@ -110,7 +114,7 @@ class OnlineLearner:
         self.pending: list[Triplet] = []
         self.rng = np.random.default_rng(self.config.seed)
         for state in self.streams.values():
-            state.buffers, state.tracks, state.last = [], OrderedDict(), None
+            state.forget()
         if bump:
             self.version += 1
 
@@ -152,9 +156,9 @@ class OnlineLearner:
             st.gaps += 1
         st.last_frame = frame
         st.frames += 1
-        st.last = None
         if len(patches) == 0:
             st.buffers = []
+            st.last = (frame, patches, np.zeros((0, 0), np.float32), set())  # labels: none
             return StepReport(0, False)
         if descriptors is None:
             t0 = time.perf_counter()
@@ -324,7 +328,7 @@ class OnlineLearner:
                                                             dtype=np.float32)).to(p.device)}
         self.pending = []
         for state in self.streams.values():
-            state.buffers = []
+            state.forget()
         self.version = int(counters["version"])
         self.batches = int(counters["batches"])
         self.skipped = int(counters.get("skipped", 0))

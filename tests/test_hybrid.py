@@ -140,6 +140,30 @@ def test_a_frame_whose_update_was_stopped_is_not_reported(smooth, monkeypatch):
     assert sorted({r[0] for r in tr.results()}) == [1, 2, 3, 4, 5]
 
 
+def test_a_stopped_update_reports_no_track_twice_and_none_it_confirmed(monkeypatch):
+    """Stopped after ending a track but before the live list is replaced, the track is in both
+    lists: reported once. A track confirmed by the stopped frame's match is not reported."""
+    tr = HybridTracker(HybridConfig(min_hits=3, max_lost_s=0.1), frame_rate=10)  # 1 frame
+    for f in (1, 2):
+        _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
+    _frame(tr, 3, [(0, 100, 50)])  # confirms track 1; track 2, tentative, ends
+    _frame(tr, 4, [(0, 100, 50), (1, 300, 50)])  # a new tentative track 3
+    _frame(tr, 5, [(1, 300, 50)])  # track 1 misses once
+    real_end = HybridTracker._end
+
+    def end_then_stop(self, track):
+        real_end(self, track)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(HybridTracker, "_end", end_then_stop)
+    with pytest.raises(KeyboardInterrupt):  # frame 6: track 1 ends, track 3 would be confirmed
+        _frame(tr, 6, [(1, 300, 50)])
+    assert [t.track_id for t in tr.ended] == [1] and 1 in [t.track_id for t in tr.live]
+    rows = tr.results()
+    assert len(rows) == len(set((r[0], r[1]) for r in rows))  # no row twice
+    assert {r[1] for r in rows} == {1}  # track 3 was confirmed in the stopped frame only
+
+
 def test_labels_name_confirmed_tracks_only_and_not_weak_detections():
     tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
     labels = []

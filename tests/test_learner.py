@@ -1,8 +1,11 @@
 """OnlineLearner driven directly: batching, optimisation steps, reset, ablation flags."""
 
+from collections import OrderedDict
+
 import numpy as np
 import pytest
 
+from learner_proc.buffers import update_track_buffers
 from learner_proc.learner import OnlineLearner
 from shared.config import LearnerConfig
 from shared.digest import state_digest
@@ -69,6 +72,20 @@ def test_the_trackers_identities_label_triplets_across_gaps(pretrained):
     learner.observe("s", 6, next(frames(1, 3, seed=1)))
     with pytest.raises(ValueError, match="2 labels for the 3 patches of frame 6"):
         learner.label("s", 6, [7, 9])
+    learner.observe("s", 7, np.zeros((0, 227, 227, 3), np.uint8))
+    with pytest.raises(ValueError, match="1 labels for the 0 patches of frame 7"):
+        learner.label("s", 7, [7])  # a frame of no patches is counted too
+    assert learner.label("s", 7, []) == 0
+
+
+def test_a_crowd_beyond_capacity_keeps_every_identity_it_labels():
+    tracks: OrderedDict = OrderedDict()
+    patches = np.zeros((6, 2, 2, 3), np.uint8)
+    update_track_buffers(tracks, [1, 2], patches[:2], maxlen=3, capacity=4)
+    for _ in range(3):
+        full = update_track_buffers(tracks, [3, 4, 5, 6, 7, 8], patches, maxlen=3, capacity=4)
+    assert list(tracks) == [3, 4, 5, 6, 7, 8]  # 1 and 2 went first; none of this frame's
+    assert [i for _, i in full] == [0, 1, 2, 3, 4, 5]  # all six fill, in three frames
 
 
 def test_labels_add_no_triplet_a_selective_buffer_already_made(pretrained):

@@ -60,6 +60,8 @@ class HybridTrack:
     memory : AppearanceMemory
     state : str
         ``"tentative"`` until ``min_hits`` consecutive matches, then ``"confirmed"``.
+    confirmed_at : int
+        The frame whose match confirmed it (0: not yet).
     hits : int
         Matches so far.
     misses : int
@@ -76,6 +78,7 @@ class HybridTrack:
     cov: np.ndarray
     memory: AppearanceMemory
     state: str = TENTATIVE
+    confirmed_at: int = 0
     hits: int = 0
     misses: int = 0
     frames: list[int] = field(default_factory=list)
@@ -283,7 +286,7 @@ class HybridTracker:
         track.frames.append(frame)
         track.boxes.append(np.asarray(box[:4], dtype=np.float64))
         if track.state == TENTATIVE and track.hits >= self.config.min_hits:
-            track.state = CONFIRMED
+            track.state, track.confirmed_at = CONFIRMED, frame
 
     # -- weights, results --------------------------------------------------------------------
 
@@ -300,14 +303,16 @@ class HybridTracker:
             start += size
 
     def tracks(self) -> list[HybridTrack]:
-        """Every track so far, ended and live, in id order."""
-        return sorted(self.ended + self.live, key=lambda t: t.track_id)
+        """Every track so far, ended and live, in id order (each once, even when an update was
+        stopped after ending a track and before the live list was replaced)."""
+        return sorted({t.track_id: t for t in self.ended + self.live}.values(),
+                      key=lambda t: t.track_id)
 
     def results(self) -> list[tuple[int, int, float, float, float, float]]:
         """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed."""
         rows = []
         for track in self.tracks():
-            if track.state != CONFIRMED:
+            if track.state != CONFIRMED or track.confirmed_at > self._done:
                 continue
             frames, boxes = self._track_boxes(track)
             for f, b in zip(frames, boxes, strict=True):
