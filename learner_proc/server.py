@@ -48,6 +48,13 @@ MAX_UNANSWERED_PUSHES = 4
 LOG = Callable[[str], None]
 
 
+def _is_bye(parts: list) -> bool:
+    try:
+        return isinstance(P.decode(parts), P.Bye)
+    except Exception:  # a late message is dropped whatever it is
+        return False
+
+
 def _source_fd(part: zmq.Frame) -> int:
     """The file descriptor of the connection a message came in on (-1 when unknown: inproc,
     or a libzmq without the deprecated ``ZMQ_SRCFD``, where only bye, silence and unreachable
@@ -135,6 +142,7 @@ class LearnerServer:
         # reconnect (it closes its old connections first), and launch.py restarts no learner
         # that exited 0.
         self._bye_ended = False
+        self._last_ended: bytes | None = None  # the connection of the session that ended last
         self._weights: tuple[int, P.Weights, list] | None = None
 
     # ---------------------------------------------------------------- loop
@@ -274,6 +282,10 @@ class LearnerServer:
         """Decode, validate and act on one message; never raises for a bad message."""
         if identity in self._gone:  # its connection closed and its session was released
             self.late_messages += 1
+            if identity == self._last_ended and _is_bye(parts):
+                # Its bye was queued before the close and read after it (the monitor's event is
+                # taken in first): the session still ended by bye, so --once may exit.
+                self._bye_ended = True
             return
         try:
             msg = P.decode(parts)
@@ -471,6 +483,6 @@ class LearnerServer:
     def _close(self, identity: bytes, bye: bool = False) -> None:
         s = self.sessions.pop(identity, None)
         if s is not None:
-            self._bye_ended = bye
+            self._bye_ended, self._last_ended = bye, identity
             self.learner.drop_stream(s.hello.stream)
             self.log(f"stream {s.hello.stream!r} closed")

@@ -465,3 +465,35 @@ def test_once_ends_on_the_last_bye_not_on_a_closed_connection_or_silence():
         assert not srv.thread.is_alive() and srv.log[-1].startswith("stopped:")
     finally:
         srv.close()
+
+
+def test_a_bye_read_after_its_connection_closed_still_ends_once():
+    """A tracker sends bye and exits: the monitor's close event can be taken in before the bye
+    it queued. The session ended by bye all the same, so --once must exit, not wait for ever."""
+    srv = Server(once=True)
+    srv.close()  # its loop stopped: the messages are handled here, in the order that races
+    ctx = zmq.Context()
+    tmp = tempfile.mkdtemp(prefix="dsr-")
+    server = LearnerServer(srv.learner, f"ipc://{tmp}/l.sock", log=lambda _m: None,
+                           context=ctx, once=True)
+    tracker = ctx.socket(zmq.DEALER)
+    try:
+        tracker.connect(server.endpoint)
+        hello = P.Hello(stream="t", model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=False)
+        for msg in (hello, P.Bye(stream="t")):
+            tracker.send_multipart(P.encode(msg))
+        assert server.sock.poll(REPLY_MS)
+        ident, *parts = server.sock.recv_multipart(copy=False)
+        server.handle(ident.bytes, parts)
+        assert isinstance(P.decode(tracker.recv_multipart()), P.Welcome)
+        server._release(ident.bytes)  # the close, seen first
+        assert not server._bye_ended
+        assert server.sock.poll(REPLY_MS)
+        ident, *parts = server.sock.recv_multipart(copy=False)
+        server.handle(ident.bytes, parts)  # then the bye it had queued
+        assert server._bye_ended and server.late_messages == 1 and not server.sessions
+    finally:
+        tracker.close(0)
+        server.sock.close(0)
+        ctx.destroy(linger=0)
+        shutil.rmtree(tmp, ignore_errors=True)
