@@ -32,19 +32,17 @@ class AppearanceMemory:
         if size < 1:
             raise ValueError(f"appearance memory size must be >= 1, got {size}")
         self.patches: deque[np.ndarray] = deque(maxlen=size)
-        self._rows = np.zeros((0, 0), dtype=np.float32)  # (size, D) ring of unit descriptors
-        self._next = 0  # the ring row the next descriptor goes to
-        self.template = np.zeros(0, dtype=np.float32)
+        self.clear()
 
     def __len__(self) -> int:
         return len(self.patches)
 
     def clear(self) -> None:
-        """Let go of the patches (each a view that holds its whole frame's patches) and the
-        descriptors: an ended track is matched with nothing again."""
+        """Back to empty, as made: let go of the patches (each a view that holds its whole
+        frame's patches) and the descriptors, e.g. when the track ends."""
         self.patches.clear()
-        self._rows = np.zeros((0, 0), dtype=np.float32)
-        self._next = 0
+        self._rows = np.zeros((0, 0), dtype=np.float32)  # (size, D) ring of unit descriptors
+        self._next = 0  # the ring row the next descriptor goes to
         self.template = np.zeros(0, dtype=np.float32)
 
     def add(self, patch: np.ndarray, descriptor: np.ndarray) -> None:
