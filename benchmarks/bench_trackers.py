@@ -36,8 +36,12 @@ ABLATIONS = {
     "no re-identification (coast 1 frame)": ["--hybrid-max-lost-s", "0.15"],
     "noise not scaled to the frame rate": ["--hybrid-reference-fps", "7"],
     "no weak-detection stage": ["--hybrid-low-score", "0.5"],
-    "raw detection boxes": ["--no-hybrid-filtered-boxes"],
-    "no gap interpolation": ["--no-hybrid-interpolate"],
+    "no appearance in the cost (w = 0, gate kept)": ["--hybrid-appearance-weight", "0"],
+    "smoothing noise not fitted (the association's)": ["--no-hybrid-fit-noise"],
+    "no smoothing (filtered boxes, linear gaps)": ["--no-hybrid-smooth"],
+    "no smoothing, no filtering (detections' boxes)": ["--no-hybrid-smooth",
+                                                       "--no-hybrid-filtered-boxes"],
+    "no coasted frames in the results": ["--no-hybrid-interpolate"],
 }
 
 

@@ -80,6 +80,10 @@ class HybridConfig:
     smooth: bool = field(default=True, metadata={
         "help": "report boxes smoothed over the whole track (Rauch-Tung-Striebel, at the end "
                 "of the sequence), which uses later detections too"})
+    fit_noise: bool = field(default=True, metadata={
+        "help": "with --hybrid-smooth: first fit the filter's process and measurement noise to "
+                "the sequence's tracks (maximum likelihood of their detections), so that the "
+                "smoothing follows this detector and camera; off: the association's noise"})
     filtered_boxes: bool = field(default=True, metadata={
         "help": "without --hybrid-smooth: report the Kalman filter's box, not the detection"})
     interpolate: bool = field(default=True, metadata={

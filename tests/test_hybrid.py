@@ -110,6 +110,27 @@ def test_an_occluded_track_coasts_on_its_velocity_and_is_reidentified():
         assert x == pytest.approx(10 + 5 * f, abs=1.0)
 
 
+def test_fitted_noise_smooths_a_jittered_walk_closer_to_the_truth():
+    # A walk at 3 px a frame, detected with 2 px of wobble: far steadier than DeepSORT's noise
+    # at 10 frames/s allows, so its smoother follows the wobble and the fitted one averages it.
+    rng = np.random.default_rng(0)
+    jitter = rng.normal(0, 2.0, (80, 2))
+    errors = {}
+    for fit in (False, True):
+        tr = HybridTracker(HybridConfig(fit_noise=fit), frame_rate=10)
+        for f in range(80):
+            _frame(tr, f + 1, [(0, 10 + 3 * f + jitter[f, 0], 50 + jitter[f, 1])])
+        rows = np.array(tr.results())
+        assert rows[:, 0].tolist() == list(range(1, 81))
+        truth = np.column_stack([10 + 3 * np.arange(80), np.full(80, 50)])
+        errors[fit] = np.abs(rows[:, 2:4] - truth).mean()
+        if fit:
+            assert tr.report_motion.process_scale < 0.5 < 1.0 < tr.report_motion.measurement_scale
+        else:
+            assert tr.report_motion is tr.motion
+    assert errors[True] < 0.6 * errors[False]
+
+
 @pytest.mark.parametrize("smooth", [True, False])
 def test_without_interpolation_only_matched_frames_are_reported(smooth):
     tr = HybridTracker(HybridConfig(interpolate=False, smooth=smooth), frame_rate=10)

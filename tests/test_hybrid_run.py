@@ -80,6 +80,11 @@ def test_hybrid_keeps_the_identity_the_paper_tracker_breaks(occluded, tmp_path):
     assert len(hybrid) == 1, hybrid
     m = json.loads((tmp_path / "hybrid" / f"{NAME}.metrics.json").read_text())
     assert m["IDSW"] == 0
+    # The smoothing's noise was fitted to the tracks: run.json says what it came to.
+    noise = json.loads((tmp_path / "hybrid" / f"{NAME}.run.json").read_text())["smoothing_noise"]
+    assert noise["process_scale"] != 1.0 and noise["measurement_scale"] != 1.0
+    assert json.loads((tmp_path / "paper" / f"{NAME}.run.json").read_text())[
+        "smoothing_noise"] is None
 
 
 def test_hybrid_learns_swaps_and_is_deterministic(occluded, tmp_path):

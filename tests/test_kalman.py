@@ -9,6 +9,7 @@ from tracker_proc.kalman import (
     CHI2_95_4DOF,
     ConstantVelocity,
     cxcywh_to_xywh,
+    filter_track,
     xywh_to_cxcywh,
 )
 
@@ -122,3 +123,24 @@ def test_smoothing_through_a_gap_follows_the_motion():
     smoothed, _ = kf.smooth(*_filter(kf, zs))
     np.testing.assert_allclose(smoothed[10:15, 0], [10.0 + 3 * k for k in range(10, 15)],
                                atol=0.5)
+
+
+def test_filter_track_runs_the_filter_from_the_first_match_to_the_last():
+    kf = ConstantVelocity(frame_scale=2.0, measurement_scale=3.0)
+    boxes = np.array([[10.0 + 3 * k, 20, 4, 8] for k in (0, 1, 2, 5, 6)])
+    frames, *states = filter_track(kf, [4, 5, 6, 9, 10], boxes)
+    assert frames.tolist() == list(range(4, 11))
+    zs = [boxes[0], boxes[1], boxes[2], None, None, boxes[3], boxes[4]]
+    for got, want in zip(states, _filter(kf, zs), strict=True):
+        np.testing.assert_allclose(got, want)
+
+
+def test_the_scales_multiply_the_noise_standard_deviations():
+    mean, _ = ConstantVelocity().initiate(BOX)
+    zero = np.zeros((1, 8, 8))
+    plain = ConstantVelocity(frame_scale=2.0)
+    scaled = ConstantVelocity(frame_scale=2.0, process_scale=2.0, measurement_scale=3.0)
+    # From a certain state, predict adds the process noise Q and project the measurement's R.
+    np.testing.assert_allclose(scaled.predict(mean, zero)[1], 4 * plain.predict(mean, zero)[1])
+    np.testing.assert_allclose(scaled.project(mean, zero)[1], 9 * plain.project(mean, zero)[1])
+    np.testing.assert_allclose(scaled.initiate(BOX)[1], plain.initiate(BOX)[1])

@@ -33,7 +33,14 @@ from shared.distance import cosine_distance_np
 from tracker_proc.appearance import AdaptiveGate, AppearanceMemory
 from tracker_proc.association import min_cost_matching
 from tracker_proc.boxes import box_iou
-from tracker_proc.kalman import CHI2_95_4DOF, ConstantVelocity, cxcywh_to_xywh, xywh_to_cxcywh
+from tracker_proc.kalman import (
+    CHI2_95_4DOF,
+    ConstantVelocity,
+    cxcywh_to_xywh,
+    filter_track,
+    xywh_to_cxcywh,
+)
+from tracker_proc.noise_fit import fit_noise, track_rows
 
 TENTATIVE, CONFIRMED = "tentative", "confirmed"
 _INFEASIBLE = 1e6
@@ -67,10 +74,8 @@ class HybridTrack:
     misses : int
         Frames since the last match (0: matched this frame).
     frames, boxes : list
-        Frames the track was matched in and the detected ``x, y, w, h`` box there.
-    history : list
-        Every frame since the first match with the Kalman state predicted for it and the state
-        after its measurement (the same when it had none), for smoothing the results.
+        Frames the track was matched in and the detected ``x, y, w, h`` box there (what the
+        results are computed from when the sequence ends).
     """
 
     track_id: int
@@ -83,8 +88,6 @@ class HybridTrack:
     misses: int = 0
     frames: list[int] = field(default_factory=list)
     boxes: list[np.ndarray] = field(default_factory=list)
-    # Per frame since the first match: (frame, predicted mean, cov, corrected mean, cov).
-    history: list[tuple] = field(default_factory=list, repr=False)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -140,6 +143,7 @@ class HybridTracker:
         # Per detection of the last update: the id of the confirmed track it was matched to,
         # when it entered the track's memory (not weak), else 0 (what the learner may label).
         self.last_labels: list[int] = []
+        self.report_motion = self.motion  # the model the last results() smoothed with
         self._next_id = 1
         self._done = 0  # the last frame update() finished: an interrupted one is not reported
 
@@ -225,7 +229,6 @@ class HybridTracker:
                                         np.stack([t.cov for t in self.live]))
         for t, m, p in zip(self.live, mean, cov, strict=True):
             t.mean, t.cov = m, p
-            t.history.append((frame, m, p, m, p))  # corrected in _hit if matched
 
     def _pairs(self, boxes: np.ndarray, descriptors: np.ndarray) -> _Pairs:
         """Every live track against every detection, computed once per frame."""
@@ -276,9 +279,6 @@ class HybridTracker:
             mean, cov = self.motion.update(track.mean[None], track.cov[None],
                                            xywh_to_cxcywh(box))
             track.mean, track.cov = mean[0], cov[0]
-            track.history[-1] = (*track.history[-1][:3], track.mean, track.cov)
-        else:
-            track.history.append((frame, track.mean, track.cov, track.mean, track.cov))
         if remember or not len(track.memory):
             track.memory.add(patch, descriptor)
         track.hits += 1
@@ -309,42 +309,48 @@ class HybridTracker:
                       key=lambda t: t.track_id)
 
     def results(self) -> list[tuple[int, int, float, float, float, float]]:
-        """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed."""
+        """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed.
+
+        With ``smooth`` and ``fit_noise``, the smoother's noise is first fitted to these tracks'
+        detections (:func:`tracker_proc.noise_fit.fit_noise`), once for the whole sequence."""
+        c = self.config
+        reported = [(t.track_id, *self._matches(t)) for t in self.tracks()
+                    if t.state == CONFIRMED and t.confirmed_at <= self._done]
+        reported = [r for r in reported if r[1]]
+        model = self.motion
+        if c.smooth and c.fit_noise and reported:
+            model = fit_noise(model, [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported])
+        self.report_motion = model
         rows = []
-        for track in self.tracks():
-            if track.state != CONFIRMED or track.confirmed_at > self._done:
-                continue
-            frames, boxes = self._track_boxes(track)
-            for f, b in zip(frames, boxes, strict=True):
-                rows.append((f, track.track_id, *map(float, b)))
+        for track_id, frames, boxes in reported:
+            for f, b in zip(*self._track_boxes(model, frames, boxes), strict=True):
+                rows.append((f, track_id, *map(float, b)))
         return rows
 
-    def _track_boxes(self, track: HybridTrack) -> tuple[list[int], list[np.ndarray]]:
+    def _matches(self, track: HybridTrack) -> tuple[list[int], np.ndarray]:
+        """The frames and ``x, y, w, h`` boxes of the matches of the frames update() finished
+        (one it was stopped in is not reported)."""
+        n = bisect.bisect_right(track.frames, self._done)
+        return track.frames[:n], np.array(track.boxes[:n]).reshape(-1, 4)
+
+    def _track_boxes(self, model: ConstantVelocity, frames: list[int], boxes: np.ndarray,
+                     ) -> tuple[list[int], np.ndarray]:
         """The frames and boxes a track reports: its matches, and with ``interpolate`` the
         frames it coasted through between two matches."""
         c = self.config
-        # Matches of the frames update() finished (one it was stopped in is not reported).
-        n = bisect.bisect_right(track.frames, self._done)
+        if not (c.smooth or c.filtered_boxes):
+            return interpolate_gaps(frames, boxes, self.max_lost) if c.interpolate else (
+                frames, boxes)
+        every, *states = filter_track(model, frames, xywh_to_cxcywh(boxes))
         if c.smooth:
             # The frames from the first match to the last (trailing coasting frames dropped).
-            hist = [h for h in track.history if h[0] <= track.frames[n - 1]] if n else []
-            if not hist:
-                return [], []
-            means, _ = self.motion.smooth(*(np.stack([h[i] for h in hist])
-                                            for i in range(1, 5)))
-            boxes = cxcywh_to_xywh(means[:, :4])
-            matched = set(track.frames)
-            keep = [k for k, h in enumerate(hist) if c.interpolate or h[0] in matched]
-            return [hist[k][0] for k in keep], [boxes[k] for k in keep]
-        frames = track.frames[:n]
-        if c.filtered_boxes:
-            by_frame = {h[0]: h[3] for h in track.history}
-            src = [cxcywh_to_xywh(by_frame[f][:4])[0] for f in frames]
-        else:
-            src = track.boxes[:n]
-        if c.interpolate:
-            return interpolate_gaps(frames, src, self.max_lost)
-        return frames, src
+            means, _ = model.smooth(*states)
+            keep = np.arange(len(every)) if c.interpolate else np.asarray(frames) - frames[0]
+            return every[keep].tolist(), cxcywh_to_xywh(means[keep, :4])
+        # Without smoothing: the filter's box after each match, gaps filled linearly.
+        filtered = cxcywh_to_xywh(states[2][np.asarray(frames) - frames[0], :4])
+        return interpolate_gaps(frames, filtered, self.max_lost) if c.interpolate else (
+            frames, filtered)
 
 
 def interpolate_gaps(frames: list[int], boxes: list[np.ndarray], max_gap: int,

@@ -52,6 +52,10 @@ class ConstantVelocity:
         noise of ``k`` reference steps compounded (``sum F^j Q F^jT``, which grows position and
         velocity variances by other factors); the README's frame-rate ablation measured it. The
         measurement noise does not change.
+    process_scale, measurement_scale : float
+        Further factors on the process and the measurement noise's standard deviations, 1 for
+        association; :func:`tracker_proc.noise_fit.fit_noise` fits them to a sequence's tracks
+        for smoothing. The initial covariance does not change with them.
 
     The defaults are DeepSORT's and BoT-SORT's (1/20 and 1/160, at 30 frames/s).
     """
@@ -59,6 +63,8 @@ class ConstantVelocity:
     std_position: float = 1.0 / 20
     std_velocity: float = 1.0 / 160
     frame_scale: float = 1.0
+    process_scale: float = 1.0
+    measurement_scale: float = 1.0
 
     @staticmethod
     def _scale(size: np.ndarray) -> np.ndarray:
@@ -80,12 +86,12 @@ class ConstantVelocity:
         f = _transition()
         s = self._scale(mean[:, 2:4])
         std = np.concatenate([self.std_position * s, self.std_velocity * s], axis=1)
-        q = _diag((self.frame_scale * std) ** 2)
+        q = _diag((self.frame_scale * self.process_scale * std) ** 2)
         return mean @ f.T, f @ cov @ f.T + q
 
     def project(self, mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The predicted measurement ``(N, 4)`` and its covariance ``(N, 4, 4)``, noise added."""
-        r = _diag((self.std_position * self._scale(mean[:, 2:4])) ** 2)
+        r = _diag((self.measurement_scale * self.std_position * self._scale(mean[:, 2:4])) ** 2)
         return mean[:, :4], cov[:, :4, :4] + r
 
     def update(self, mean: np.ndarray, cov: np.ndarray, boxes: np.ndarray,
@@ -130,6 +136,33 @@ class ConstantVelocity:
             mean[k] = post_mean[k] + gain @ (mean[k + 1] - prior_mean[k + 1])
             cov[k] = post_cov[k] + gain @ (cov[k + 1] - prior_cov[k + 1]) @ gain.T
         return mean, cov
+
+
+def filter_track(model: ConstantVelocity, frames: list[int], boxes: np.ndarray,
+                 ) -> tuple[np.ndarray, ...]:
+    """Run ``model`` over one track, every frame from its first match to its last.
+
+    ``frames`` are increasing and ``boxes`` their ``(T, 4)`` ``cx, cy, w, h`` measurements; a
+    frame between them without one is predicted only. Returns the frame numbers and, for each,
+    the predicted mean and covariance and the state after its measurement (the prediction again
+    where it had none), the arguments of :meth:`ConstantVelocity.smooth`. The first frame's
+    prediction is its initial state.
+    """
+    z = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    first, last = frames[0], frames[-1]
+    at = {f - first: k for k, f in enumerate(frames)}
+    n = last - first + 1
+    prior_m, post_m = np.zeros((n, 8)), np.zeros((n, 8))
+    prior_c, post_c = np.zeros((n, 8, 8)), np.zeros((n, 8, 8))
+    mean, cov = model.initiate(z[:1])
+    for j in range(n):
+        if j:
+            mean, cov = model.predict(mean, cov)
+        prior_m[j], prior_c[j] = mean[0], cov[0]
+        if j and j in at:
+            mean, cov = model.update(mean, cov, z[at[j]][None])
+        post_m[j], post_c[j] = mean[0], cov[0]
+    return np.arange(first, last + 1), prior_m, prior_c, post_m, post_c
 
 
 def _transition() -> np.ndarray:

@@ -74,6 +74,10 @@ class SequenceReport:
     metrics: dict | None = None
     metrics_error: str = ""  # why scoring against the ground truth failed, if it did
     results: str = ""
+    results_s: float = 0.0  # computing the results after the last frame (the hybrid's fit)
+    # The hybrid tracker: the factors on its noise that its smoothing was fitted to
+    # (process_scale, measurement_scale; tracker_proc.noise_fit), 1 and 1 when not fitted.
+    smoothing_noise: dict | None = None
 
 
 def _warn(line: str) -> None:
@@ -221,7 +225,13 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
     # The results before the wait for the learner's summary (up to --learner-timeout): a second
     # Ctrl-C, a SIGTERM or a kill during that wait must not cost what was tracked.
+    began = time.perf_counter()
     rows = tracker.results()
+    report.results_s = time.perf_counter() - began
+    fitted = getattr(tracker, "report_motion", None)
+    if fitted is not None:
+        report.smoothing_noise = {"process_scale": fitted.process_scale,
+                                  "measurement_scale": fitted.measurement_scale}
     report.tracks = len({r[1] for r in rows})
     result_path = out_dir / f"{seq.name}.txt"
     write_results(result_path, rows)
