@@ -316,3 +316,39 @@ def test_a_scoring_failure_keeps_run_json_and_closes_the_sinks(assets, tmp_path,
     assert saved["frames"] == FRAMES and saved["metrics"] is None
     assert saved["metrics_error"] == "ValueError: scoring broke"
     assert closed == [report] and (tmp_path / f"{NAME}.txt").exists()
+
+
+def test_a_stop_during_the_noise_fit_keeps_the_rows_smoothed_without_it(assets, tmp_path,
+                                                                        monkeypatch):
+    import tracker_proc.hybrid as hybrid
+    import tracker_proc.run as run
+    from shared.config import HybridConfig
+    from tracker_proc.describer import HotSwapDescriber
+    from tracker_proc.motio import load_sequence
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(hybrid, "fit_noise", stopped)
+    closed = []
+
+    class Sink:
+        def on_frame(self, view):
+            pass
+
+        def close(self, report):
+            closed.append(report)
+
+    with pytest.raises(KeyboardInterrupt):
+        run.track_sequence(load_sequence(assets["seq"]),
+                           HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path,
+                           progress=False, sinks=[Sink()], config=HybridConfig())
+    partial = tmp_path / f"{NAME}.partial.txt"
+    assert rows_of(partial) and closed == [None]
+    assert not (tmp_path / f"{NAME}.txt").exists()
+    # The same rows as a run that never fits: nothing tracked was lost to the stop.
+    monkeypatch.undo()
+    run.track_sequence(load_sequence(assets["seq"]),
+                       HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path / "plain",
+                       progress=False, config=HybridConfig(fit_noise=False))
+    assert rows_of(partial) == rows_of(tmp_path / "plain" / f"{NAME}.txt")

@@ -143,7 +143,8 @@ class HybridTracker:
         # Per detection of the last update: the id of the confirmed track it was matched to,
         # when it entered the track's memory (not weak), else 0 (what the learner may label).
         self.last_labels: list[int] = []
-        self.report_motion = self.motion  # the model the last results() smoothed with
+        # The model the last results() smoothed with (None: not smoothed).
+        self.report_motion: ConstantVelocity | None = None
         self._next_id = 1
         self._done = 0  # the last frame update() finished: an interrupted one is not reported
 
@@ -153,7 +154,8 @@ class HybridTracker:
                patches: np.ndarray, scores: np.ndarray | None = None) -> list[int]:
         """Associate one frame; returns the track id given to each detection (0: none).
 
-        ``descriptors`` are unit rows, as :mod:`shared.models` returns them."""
+        ``descriptors`` are unit rows, as :mod:`shared.models` returns them. Frames are numbered
+        one after the other: :meth:`results` runs the motion model one step per number."""
         c = self.config
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         n = len(boxes)
@@ -308,19 +310,20 @@ class HybridTracker:
         return sorted({t.track_id: t for t in self.ended + self.live}.values(),
                       key=lambda t: t.track_id)
 
-    def results(self) -> list[tuple[int, int, float, float, float, float]]:
+    def results(self, fit: bool = True) -> list[tuple[int, int, float, float, float, float]]:
         """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed.
 
         With ``smooth`` and ``fit_noise``, the smoother's noise is first fitted to these tracks'
-        detections (:func:`tracker_proc.noise_fit.fit_noise`), once for the whole sequence."""
+        detections (:func:`tracker_proc.noise_fit.fit_noise`), once for the whole sequence;
+        ``fit=False`` skips the fit (seconds on a long run), for results wanted at once."""
         c = self.config
         reported = [(t.track_id, *self._matches(t)) for t in self.tracks()
                     if t.state == CONFIRMED and t.confirmed_at <= self._done]
         reported = [r for r in reported if r[1]]
         model = self.motion
-        if c.smooth and c.fit_noise and reported:
+        if fit and c.smooth and c.fit_noise and reported:
             model = fit_noise(model, [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported])
-        self.report_motion = model
+        self.report_motion = model if c.smooth else None
         rows = []
         for track_id, frames, boxes in reported:
             for f, b in zip(*self._track_boxes(model, frames, boxes), strict=True):

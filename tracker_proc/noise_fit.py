@@ -5,7 +5,7 @@ keeps DeepSORT's constants. The boxes reported once the sequence has ended are a
 question: how much of a detection's wobble is the object moving and how much is the detector.
 That ratio depends on the detector, the camera and the frame rate, and the tracks themselves
 say what it is: :func:`fit_noise` scales the process and the measurement noise to maximise the
-likelihood of every track's detections under the filter (its innovations), with no ground truth.
+likelihood of the tracks' detections under the filter (its innovations), with no ground truth.
 """
 
 from __future__ import annotations
@@ -72,17 +72,20 @@ def fit_noise(model: ConstantVelocity, tracks: list[np.ndarray], min_measurement
     Maximum likelihood over both factors (Nelder-Mead on their logarithms, each within a factor
     of 64 of the model's). With fewer than ``min_measurements`` measurements to learn from
     (each track's first does not count), ``model`` is returned as it is. Two numbers need no
-    more than the ``max_tracks`` longest tracks, their first ``max_frames`` frames each, which
-    bounds the time a long run's fit takes.
+    more than the ``max_tracks`` tracks of the most measurements, their first ``max_frames``
+    frames each, which bounds the time a long run's fit takes.
 
     Parameters
     ----------
     tracks : list of (T_i, 4) arrays
         As :func:`negative_log_likelihood` takes them.
     """
-    longest = sorted((t for t in tracks if len(t) > 1), key=len, reverse=True)[:max_tracks]
+    def seen(t: np.ndarray) -> int:
+        return int(np.sum(~np.isnan(t[1:, 0])))
+
+    longest = sorted((t for t in tracks if len(t) > 1), key=seen, reverse=True)[:max_tracks]
     tracks = [t[:max_frames] for t in longest]
-    if sum(int(np.sum(~np.isnan(t[1:, 0]))) for t in tracks) < min_measurements:
+    if sum(seen(t) for t in tracks) < min_measurements:
         return model
 
     def scaled(x: np.ndarray) -> ConstantVelocity:

@@ -75,8 +75,9 @@ class SequenceReport:
     metrics_error: str = ""  # why scoring against the ground truth failed, if it did
     results: str = ""
     results_s: float = 0.0  # computing the results after the last frame (the hybrid's fit)
-    # The hybrid tracker: the factors on its noise that its smoothing was fitted to
-    # (process_scale, measurement_scale; tracker_proc.noise_fit), 1 and 1 when not fitted.
+    # The hybrid tracker's smoothing: the factors on its noise's standard deviations it was
+    # fitted to (process_scale, measurement_scale; tracker_proc.noise_fit), 1 and 1 when not
+    # fitted; None when nothing was smoothed.
     smoothing_noise: dict | None = None
 
 
@@ -226,7 +227,11 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
     # The results before the wait for the learner's summary (up to --learner-timeout): a second
     # Ctrl-C, a SIGTERM or a kill during that wait must not cost what was tracked.
     began = time.perf_counter()
-    rows = tracker.results()
+    try:
+        rows = tracker.results()
+    except BaseException as exc:  # stopped during the hybrid's noise fit: the rows without it
+        _failed(out_dir, seq, tracker, sinks, report.frames, exc)
+        raise
     report.results_s = time.perf_counter() - began
     fitted = getattr(tracker, "report_motion", None)
     if fitted is not None:
@@ -286,9 +291,12 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
 
 def _failed(out_dir: Path, seq, tracker: Tracker | HybridTracker, sinks: Seq, frames: int,
             exc: BaseException) -> None:
-    """Keep what a failed run tracked: the rows in ``<name>.partial.txt``, the sinks closed."""
+    """Keep what a failed run tracked: the rows in ``<name>.partial.txt``, the sinks closed.
+    The hybrid tracker's rows are smoothed without fitting its noise, which could take seconds
+    of a stop's grace."""
     partial = out_dir / f"{seq.name}.partial.txt"
-    write_results(partial, tracker.results())
+    rows = tracker.results(fit=False) if isinstance(tracker, HybridTracker) else tracker.results()
+    write_results(partial, rows)
     why = "interrupted" if isinstance(exc, (SystemExit, KeyboardInterrupt)) else "failed"
     _warn(f"{seq.name}: {why} after frame {frames}; what was tracked is in {partial}")
     for sink in sinks:
