@@ -291,6 +291,19 @@ def test_bad_input(name, assets, clean_run, tmp_path):
         assert not partial.exists()
 
 
+class _ClosedSink:
+    """A frame sink that records what it was closed with (a report, or None on a failure)."""
+
+    def __init__(self) -> None:
+        self.closed: list = []
+
+    def on_frame(self, view) -> None:
+        pass
+
+    def close(self, report) -> None:
+        self.closed.append(report)
+
+
 def test_a_scoring_failure_keeps_run_json_and_closes_the_sinks(assets, tmp_path, monkeypatch):
     import tracker_proc.run as run
     from tracker_proc.describer import HotSwapDescriber
@@ -300,22 +313,14 @@ def test_a_scoring_failure_keeps_run_json_and_closes_the_sinks(assets, tmp_path,
         raise ValueError("scoring broke")
 
     monkeypatch.setattr(run, "evaluate", broken)
-    closed = []
-
-    class Sink:
-        def on_frame(self, view):
-            pass
-
-        def close(self, report):
-            closed.append(report)
-
+    sink = _ClosedSink()
     report = run.track_sequence(load_sequence(assets["seq"]),
                                 HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path,
-                                progress=False, sinks=[Sink()])
+                                progress=False, sinks=[sink])
     saved = json.loads((tmp_path / f"{NAME}.run.json").read_text())
     assert saved["frames"] == FRAMES and saved["metrics"] is None
     assert saved["metrics_error"] == "ValueError: scoring broke"
-    assert closed == [report] and (tmp_path / f"{NAME}.txt").exists()
+    assert sink.closed == [report] and (tmp_path / f"{NAME}.txt").exists()
 
 
 def test_a_stop_during_the_noise_fit_keeps_the_rows_smoothed_without_it(assets, tmp_path,
@@ -330,21 +335,13 @@ def test_a_stop_during_the_noise_fit_keeps_the_rows_smoothed_without_it(assets, 
         raise KeyboardInterrupt
 
     monkeypatch.setattr(hybrid, "fit_noise", stopped)
-    closed = []
-
-    class Sink:
-        def on_frame(self, view):
-            pass
-
-        def close(self, report):
-            closed.append(report)
-
+    sink = _ClosedSink()
     with pytest.raises(KeyboardInterrupt):
         run.track_sequence(load_sequence(assets["seq"]),
                            HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path,
-                           progress=False, sinks=[Sink()], config=HybridConfig())
+                           progress=False, sinks=[sink], config=HybridConfig())
     partial = tmp_path / f"{NAME}.partial.txt"
-    assert rows_of(partial) and closed == [None]
+    assert rows_of(partial) and sink.closed == [None]
     assert not (tmp_path / f"{NAME}.txt").exists()
     # The same rows as a run that never fits: nothing tracked was lost to the stop.
     monkeypatch.undo()
