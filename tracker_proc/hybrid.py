@@ -187,6 +187,7 @@ class HybridTracker:
                                and pairs.iou[t, d] >= c.vouch_iou])
         ids = [0] * n
         labels = [0] * n
+        self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
         for t, d in matches:
             # Weak detections place the box but do not enter the appearance memory.
             track = self.live[t]
@@ -275,12 +276,19 @@ class HybridTracker:
         self._next_id += 1
         return track
 
+    def _correct(self, tracks: list[HybridTrack], boxes: np.ndarray) -> None:
+        """The motion state of every matched track corrected by its box, in one call."""
+        if not tracks:
+            return
+        mean, cov = self.motion.update(np.stack([t.mean for t in tracks]),
+                                       np.stack([t.cov for t in tracks]), xywh_to_cxcywh(boxes))
+        for t, m, p in zip(tracks, mean, cov, strict=True):
+            t.mean, t.cov = m, p
+
     def _hit(self, track: HybridTrack, frame: int, box: np.ndarray, descriptor: np.ndarray,
              patch: np.ndarray, *, remember: bool) -> None:
-        if track.hits:
-            mean, cov = self.motion.update(track.mean[None], track.cov[None],
-                                           xywh_to_cxcywh(box))
-            track.mean, track.cov = mean[0], cov[0]
+        """Count a match (its motion state corrected by :meth:`_correct`, a new track's set by
+        :meth:`_start`): the patch remembered, the frame and box recorded."""
         if remember or not len(track.memory):
             track.memory.add(patch, descriptor)
         track.hits += 1

@@ -97,12 +97,18 @@ class ConstantVelocity:
     def update(self, mean: np.ndarray, cov: np.ndarray, boxes: np.ndarray,
                ) -> tuple[np.ndarray, np.ndarray]:
         """Correct ``(N, 8)`` states with their ``(N, 4)`` measured ``cx, cy, w, h`` boxes."""
+        return self.correct(mean, cov, boxes)[:2]
+
+    def correct(self, mean: np.ndarray, cov: np.ndarray, boxes: np.ndarray,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`update`, also returning each measurement's innovation ``(N, 4)`` and its
+        covariance ``(N, 4, 4)``, which the measurement's likelihood is computed from."""
         z_mean, s = self.project(mean, cov)
         gain = np.linalg.solve(s, cov[:, :4, :]).transpose(0, 2, 1)  # P H^T S^-1, S symmetric
         innovation = np.asarray(boxes, dtype=np.float64).reshape(-1, 4) - z_mean
         new_mean = mean + np.einsum("nij,nj->ni", gain, innovation)
         new_cov = cov - gain @ s @ gain.transpose(0, 2, 1)
-        return new_mean, new_cov
+        return new_mean, new_cov, innovation, s
 
     def gating_distance(self, mean: np.ndarray, cov: np.ndarray, boxes: np.ndarray,
                         ) -> np.ndarray:

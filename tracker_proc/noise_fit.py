@@ -54,14 +54,13 @@ def negative_log_likelihood(model: ConstantVelocity, tracks: list[np.ndarray]) -
             seen = ~np.isnan(z[:, j, 0])
             if not seen.any():
                 continue
-            z_mean, s = model.project(mean[seen], cov[seen])
-            innovation = z[seen, j] - z_mean
+            mean[seen], cov[seen], innovation, s = model.correct(mean[seen], cov[seen],
+                                                                 z[seen, j])
             _, logdet = np.linalg.slogdet(s)
             mahalanobis = np.einsum("ni,ni->n", innovation,
                                     np.linalg.solve(s, innovation[..., None])[..., 0])
             total += 0.5 * float(np.sum(logdet + mahalanobis))
             count += int(seen.sum())
-            mean[seen], cov[seen] = model.update(mean[seen], cov[seen], z[seen, j])
     return total / count if count else 0.0
 
 
