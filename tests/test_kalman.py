@@ -144,3 +144,15 @@ def test_the_scales_multiply_the_noise_standard_deviations():
     np.testing.assert_allclose(scaled.predict(mean, zero)[1], 4 * plain.predict(mean, zero)[1])
     np.testing.assert_allclose(scaled.project(mean, zero)[1], 9 * plain.project(mean, zero)[1])
     np.testing.assert_allclose(scaled.initiate(BOX)[1], plain.initiate(BOX)[1])
+
+
+def test_correct_is_update_with_its_innovation_and_covariance():
+    kf = ConstantVelocity()
+    mean, cov = kf.predict(*kf.initiate(BOX))
+    box = BOX + np.array([[1.0, -2.0, 0.5, 0.0]])
+    new_mean, new_cov, innovation, s = kf.correct(mean, cov, box)
+    z_mean, z_cov = kf.project(mean, cov)
+    np.testing.assert_allclose(innovation, box - z_mean)
+    np.testing.assert_allclose(s, z_cov)
+    for got, want in zip((new_mean, new_cov), kf.update(mean, cov, box), strict=True):
+        np.testing.assert_array_equal(got, want)
