@@ -10,6 +10,7 @@ from tracker_proc.kalman import (
     ConstantVelocity,
     cxcywh_to_xywh,
     filter_track,
+    track_rows,
     xywh_to_cxcywh,
 )
 
@@ -128,8 +129,8 @@ def test_smoothing_through_a_gap_follows_the_motion():
 def test_filter_track_runs_the_filter_from_the_first_match_to_the_last():
     kf = ConstantVelocity(frame_scale=2.0, measurement_scale=3.0)
     boxes = np.array([[10.0 + 3 * k, 20, 4, 8] for k in (0, 1, 2, 5, 6)])
-    frames, *states = filter_track(kf, [4, 5, 6, 9, 10], boxes)
-    assert frames.tolist() == list(range(4, 11))
+    states = filter_track(kf, track_rows([4, 5, 6, 9, 10], boxes))
+    assert len(states[0]) == len(range(4, 11))
     zs = [boxes[0], boxes[1], boxes[2], None, None, boxes[3], boxes[4]]
     for got, want in zip(states, _filter(kf, zs), strict=True):
         np.testing.assert_allclose(got, want)

@@ -38,9 +38,10 @@ from tracker_proc.kalman import (
     ConstantVelocity,
     cxcywh_to_xywh,
     filter_track,
+    track_rows,
     xywh_to_cxcywh,
 )
-from tracker_proc.noise_fit import fit_noise, track_rows
+from tracker_proc.noise_fit import fit_noise
 
 TENTATIVE, CONFIRMED = "tentative", "confirmed"
 _INFEASIBLE = 1e6
@@ -328,13 +329,14 @@ class HybridTracker:
         reported = [(t.track_id, *self._matches(t)) for t in self.tracks()
                     if t.state == CONFIRMED and t.confirmed_at <= self._done]
         reported = [r for r in reported if r[1]]
+        measured = [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported]
         model = self.motion
         if fit and c.smooth and c.fit_noise and reported:
-            model = fit_noise(model, [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported])
+            model = fit_noise(model, measured)
         self.report_motion = model if c.smooth else None
         rows = []
-        for track_id, frames, boxes in reported:
-            for f, b in zip(*self._track_boxes(model, frames, boxes), strict=True):
+        for (track_id, frames, boxes), track in zip(reported, measured, strict=True):
+            for f, b in zip(*self._track_boxes(model, frames, boxes, track), strict=True):
                 rows.append((f, track_id, *map(float, b)))
         return rows
 
@@ -345,19 +347,20 @@ class HybridTracker:
         return track.frames[:n], np.array(track.boxes[:n]).reshape(-1, 4)
 
     def _track_boxes(self, model: ConstantVelocity, frames: list[int], boxes: np.ndarray,
-                     ) -> tuple[list[int], np.ndarray]:
+                     measured: np.ndarray) -> tuple[list[int], np.ndarray]:
         """The frames and boxes a track reports: its matches, and with ``interpolate`` the
-        frames it coasted through between two matches."""
+        frames it coasted through between two matches. ``boxes`` are the matches' ``x, y, w,
+        h``, ``measured`` the same as :func:`tracker_proc.kalman.track_rows`."""
         c = self.config
         if not (c.smooth or c.filtered_boxes):
             return interpolate_gaps(frames, boxes, self.max_lost) if c.interpolate else (
                 frames, boxes)
-        every, *states = filter_track(model, frames, xywh_to_cxcywh(boxes))
+        states = filter_track(model, measured)
         if c.smooth:
             # The frames from the first match to the last (trailing coasting frames dropped).
             means, _ = model.smooth(*states)
-            keep = np.arange(len(every)) if c.interpolate else np.asarray(frames) - frames[0]
-            return every[keep].tolist(), cxcywh_to_xywh(means[keep, :4])
+            keep = np.arange(len(measured)) if c.interpolate else np.asarray(frames) - frames[0]
+            return (frames[0] + keep).tolist(), cxcywh_to_xywh(means[keep, :4])
         # Without smoothing: the filter's box after each match, gaps filled linearly.
         filtered = cxcywh_to_xywh(states[2][np.asarray(frames) - frames[0], :4])
         return interpolate_gaps(frames, filtered, self.max_lost) if c.interpolate else (

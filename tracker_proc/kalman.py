@@ -144,31 +144,36 @@ class ConstantVelocity:
         return mean, cov
 
 
-def filter_track(model: ConstantVelocity, frames: list[int], boxes: np.ndarray,
-                 ) -> tuple[np.ndarray, ...]:
-    """Run ``model`` over one track, every frame from its first match to its last.
+def track_rows(frames: list[int], boxes: np.ndarray) -> np.ndarray:
+    """One track's measurements as :func:`filter_track` and
+    :func:`tracker_proc.noise_fit.fit_noise` take them: a ``(T, 4)`` row per frame from the
+    first of ``frames`` (increasing) to the last, its ``cx, cy, w, h`` box where it has one of
+    ``boxes``, NaN in the frames between."""
+    rows = np.full((frames[-1] - frames[0] + 1, 4), np.nan)
+    rows[np.asarray(frames) - frames[0]] = boxes
+    return rows
 
-    ``frames`` are increasing and ``boxes`` their ``(T, 4)`` ``cx, cy, w, h`` measurements; a
-    frame between them without one is predicted only. Returns the frame numbers and, for each,
-    the predicted mean and covariance and the state after its measurement (the prediction again
-    where it had none), the arguments of :meth:`ConstantVelocity.smooth`. The first frame's
-    prediction is its initial state.
+
+def filter_track(model: ConstantVelocity, rows: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Run ``model`` over one track's :func:`track_rows`, a frame without a measurement
+    predicted only.
+
+    Returns, for each row, the predicted mean and covariance and the state after its
+    measurement (the prediction again where it had none): the arguments of
+    :meth:`ConstantVelocity.smooth`. The first row's prediction is its initial state.
     """
-    z = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    first, last = frames[0], frames[-1]
-    at = {f - first: k for k, f in enumerate(frames)}
-    n = last - first + 1
+    n = len(rows)
     prior_m, post_m = np.zeros((n, 8)), np.zeros((n, 8))
     prior_c, post_c = np.zeros((n, 8, 8)), np.zeros((n, 8, 8))
-    mean, cov = model.initiate(z[:1])
+    mean, cov = model.initiate(rows[:1])
     for j in range(n):
         if j:
             mean, cov = model.predict(mean, cov)
         prior_m[j], prior_c[j] = mean[0], cov[0]
-        if j and j in at:
-            mean, cov = model.update(mean, cov, z[at[j]][None])
+        if j and not np.isnan(rows[j, 0]):
+            mean, cov = model.update(mean, cov, rows[j][None])
         post_m[j], post_c[j] = mean[0], cov[0]
-    return np.arange(first, last + 1), prior_m, prior_c, post_m, post_c
+    return prior_m, prior_c, post_m, post_c
 
 
 def _transition() -> np.ndarray:

@@ -23,14 +23,6 @@ _CHUNK = 64
 _LOG2_BOUND = 6.0
 
 
-def track_rows(frames: list[int], boxes: np.ndarray) -> np.ndarray:
-    """One track's ``(T, 4)`` rows for the functions below: its ``cx, cy, w, h`` boxes at
-    ``frames`` (increasing), NaN in the frames between them it had no measurement in."""
-    rows = np.full((frames[-1] - frames[0] + 1, 4), np.nan)
-    rows[np.asarray(frames) - frames[0]] = boxes
-    return rows
-
-
 def negative_log_likelihood(model: ConstantVelocity, tracks: list[np.ndarray]) -> float:
     """Mean negative log-likelihood of the tracks' measurements under ``model`` (constant terms
     left out), each track's first measurement excepted, which only starts it.
@@ -38,8 +30,8 @@ def negative_log_likelihood(model: ConstantVelocity, tracks: list[np.ndarray]) -
     Parameters
     ----------
     tracks : list of (T_i, 4) arrays
-        One row per frame from a track's first match to its last, ``cx, cy, w, h``, and NaN
-        rows for the frames it coasted through.
+        Each track's :func:`tracker_proc.kalman.track_rows`: a row per frame from its first
+        match to its last, ``cx, cy, w, h``, NaN in the frames it coasted through.
     """
     total, count = 0.0, 0
     order = sorted(tracks, key=len)
