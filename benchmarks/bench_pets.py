@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_pets.py [--seq ../shared/data/PETS09-S2L1] [--only NAME ...]
 
-Runs, each printing its figures:
+Runs of the paper's tracker (``--tracker paper``), each printing its figures:
 
 - ``no-learning``: pretrained AlexNet3, compared with the reference implementation's
   MOTA 56.6 / IDF1 30.7 / IDSW 137 (tolerance 1.5 MOTA points)
@@ -40,8 +40,10 @@ def env() -> dict:
 
 
 def launch(*args: str) -> float:
+    """A ``launch.py`` run of the paper's tracker, whose figures the reference pins."""
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, str(ROOT / "launch.py"), *args], env=env(), check=True)
+    subprocess.run([sys.executable, str(ROOT / "launch.py"), "--tracker", "paper", *args],
+                   env=env(), check=True)
     return time.perf_counter() - t0
 
 
@@ -63,7 +65,7 @@ def check_accuracy(label: str, rep: dict, failures: list[str]) -> None:
 
 def run_no_learning(seq: Path, out: Path, max_frames: int) -> dict:
     subprocess.run([sys.executable, "-m", "tracker_proc", "--seq", str(seq), "--out", str(out),
-                    "--max-frames", str(max_frames)], env=env(), check=True,
+                    "--tracker", "paper", "--max-frames", str(max_frames)], env=env(), check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return report(out, seq.name)
 
@@ -138,7 +140,7 @@ def main() -> int:
         data = bytearray(rec.read_bytes())
         data[len(data) // 2] ^= 0xFF  # one flipped bit pattern in the middle of the file
         bad.write_bytes(bytes(data))
-        proc = subprocess.run([sys.executable, "-m", "tools.replay", str(bad)], env=env(),
+        proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(bad)], env=env(),
                               capture_output=True, text=True)
         print(f"corrupted recording: exit {proc.returncode}: {proc.stderr.strip()[-400:]}")
         if proc.returncode == 0:

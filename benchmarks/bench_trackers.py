@@ -23,11 +23,11 @@ from speed import cpu_model  # this folder is on sys.path when a script here run
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "PETS09-S2L1"
-ROWS = {
-    "paper, no learning": ["--tracker", "paper", "--no-learning"],
-    "paper, learning": ["--tracker", "paper"],
-    "hybrid, no learning": ["--tracker", "hybrid", "--no-learning"],
+ROWS = {  # the default first
     "hybrid, learning": ["--tracker", "hybrid"],
+    "hybrid, no learning": ["--tracker", "hybrid", "--no-learning"],
+    "paper, learning": ["--tracker", "paper"],
+    "paper, no learning": ["--tracker", "paper", "--no-learning"],
 }
 # One component of the hybrid tracker off per row.
 ABLATIONS = {

@@ -44,7 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tracker_proc.metrics import evaluate_files
-from tracker_proc.motio import read_mot_file, write_results
+from tracker_proc.motformat import read_mot_file, write_results
 
 TOL = 0.005
 KEY_METRICS = ("HOTA", "MOTA", "MOTP", "IDF1")

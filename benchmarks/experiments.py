@@ -42,7 +42,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tracker_proc.motio import MotFormatError, find_sequences, load_sequence  # noqa: E402
+from tracker_proc.motformat import MotFormatError  # noqa: E402
+from tracker_proc.sources.folder import find_sequences, load_sequence  # noqa: E402
 
 VARIANTS: dict[str, list[str]] = {
     "pretrained": ["--no-learning"],
@@ -273,7 +274,7 @@ def bar_plot(path: Path, rows: list[dict]) -> str | None:
     if not tops:
         return "no finished cell has MOTA, IDF1 or HOTA (failed, or no gt)"
     try:
-        from tracker_proc.plots import PlotsUnavailable, pyplot
+        from tracker_proc.sinks.plots import PlotsUnavailable, pyplot
         plt = pyplot()
     except PlotsUnavailable:
         return "matplotlib missing"

@@ -3,9 +3,9 @@
     .venv/bin/python benchmarks/speed.py [--seq DIR] [--repeats 3] [--max-frames N]
                                          [--json FILE] [--no-quality]
 
-Default sequence: ``../shared/data/PETS09-S2L1``, or a generated one when that is absent. Runs,
-interleaved and repeated (this machine's speed drifts by up to 30% from minute to minute, so
-only medians of interleaved runs compare):
+The paper's tracker (``--tracker paper``). Default sequence: ``../shared/data/PETS09-S2L1``,
+or a generated one when that is absent. Runs, interleaved and repeated (this machine's speed
+drifts by up to 30% from minute to minute, so only medians of interleaved runs compare):
 
 - ``sequential``: the baseline, one process doing the same work in a plain loop (read, crop,
   describe, associate, learn from the frame with the same descriptors, swap in the newest
@@ -110,9 +110,10 @@ def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> d
     from shared.weights import load_pretrained
     from tracker_proc.describer import HotSwapDescriber
     from tracker_proc.metrics import evaluate
-    from tracker_proc.motio import load_sequence, read_mot_file, write_results
+    from tracker_proc.motformat import read_mot_file, write_results
     from tracker_proc.patches import crop_patches
-    from tracker_proc.tracker import Tracker
+    from tracker_proc.sources.folder import load_sequence
+    from tracker_proc.trackers.paper import PaperTracker
 
     device = configure_torch("auto", 0, 0, share=False)  # alone on the machine: every core
     precision, _ = resolve_precision(precision, device)
@@ -120,7 +121,7 @@ def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> d
     state = load_pretrained("alexnet3", log=lambda _m: None)
     describer = HotSwapDescriber("alexnet3", state, device, precision)
     learner = OnlineLearner("alexnet3", state, LearnerConfig(), device, precision=precision)
-    tracker = Tracker(TrackerConfig())
+    tracker = PaperTracker(TrackerConfig())
     n = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     described = patches_seen = 0
 
@@ -177,8 +178,8 @@ def _summary(out: Path, name: str, log: str = "") -> dict:
 
 def run_launch(seq: Path, out: Path, frames: list[str], *flags: str) -> dict:
     proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--seq", str(seq), "--out",
-                           str(out), *frames, *flags], env=env(), capture_output=True,
-                          text=True)
+                           str(out), "--tracker", "paper", *frames, *flags], env=env(),
+                          capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"launch.py {' '.join(flags)} failed:\n{proc.stderr[-2000:]}")
     return _summary(out, seq.name, proc.stderr)
@@ -192,7 +193,7 @@ def run_async_stopped(seq: Path, out: Path, frames: list[str]) -> dict:
         try:
             tracker = subprocess.Popen([sys.executable, "-m", "tracker_proc", "--seq", str(seq),
                                         "--out", str(out), "--endpoint", endpoint, "--mode",
-                                        "async", *frames], env=env(),
+                                        "async", "--tracker", "paper", *frames], env=env(),
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             for line in learner.stderr:
                 if "connected" in line:

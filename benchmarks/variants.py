@@ -27,7 +27,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tracker_proc.motio import load_sequence, read_mot_file  # noqa: E402
+from tracker_proc.motformat import read_mot_file  # noqa: E402
+from tracker_proc.sources.folder import load_sequence  # noqa: E402
 
 
 def _save(path: Path, rows: np.ndarray) -> None:

@@ -16,11 +16,12 @@ from learner_proc import log
 from learner_proc.checkpoint import DEFAULT_EVERY
 from shared.archs import ARCHS
 from shared.config import DEFAULT_ENDPOINT, LearnerConfig
+from shared.lifeline import add_lifeline_arg, watch_parent
 from shared.runtime import PRECISIONS, configure_torch, resolve_precision
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m learner_proc", description=__doc__)
+    p = argparse.ArgumentParser(prog="delta-learner", description=__doc__)
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="ZeroMQ endpoint to bind")
     p.add_argument("--model", default="alexnet3", choices=sorted(ARCHS))
     p.add_argument("--weights", help="pretrained weights (.npz or torchvision .pth)")
@@ -71,6 +72,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     # stream's frame K is observed, before its ack (and weights it caused) are sent. The ack of
     # K - 1 left a frame's work earlier, so the tracker's last acknowledged frame is K - 1.
     p.add_argument("--fault-at-frame", default="", help=argparse.SUPPRESS)
+    add_lifeline_arg(p)  # launch.py and delta_tracking: end with the process that started us
     return p.parse_args(argv)
 
 
@@ -104,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["keygen"]:
         return keygen_main(argv[1:])
     args = parse_args(argv)
+    if args.exit_with_parent:
+        watch_parent("learner")
     if args.resume and not args.checkpoint_dir:
         log("error: --resume needs --checkpoint-dir")
         return 2

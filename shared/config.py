@@ -32,7 +32,7 @@ class LearnerConfig:
 
 @dataclass(frozen=True)
 class HybridConfig:
-    """Association rules of the hybrid tracker (:mod:`tracker_proc.hybrid`): the DELTA
+    """Association rules of the hybrid tracker (:mod:`tracker_proc.trackers.hybrid`): the DELTA
     descriptor with a constant-velocity motion model. Each default is a published tracker's or
     follows from a principle; README.md lists them with their reasons. Every field is also a
     ``--hybrid-*`` flag of the tracker and of ``launch.py``."""

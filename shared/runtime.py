@@ -21,20 +21,24 @@ _ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
-def configure_torch(device: str, threads: int, seed: int, share: bool = True) -> torch.device:
+def configure_torch(device: str, threads: int, seed: int, share: bool = True,
+                    deterministic: bool = True) -> torch.device:
     """Fix threads, seeds and deterministic kernels; returns the device to run on.
 
     ``threads=0`` takes half the cores when another process shares the machine (``share``: the
     tracker and the learner), else all of them. Results are repeatable for the same thread
     count on the same machine; a different count may change float sums in the last bits.
+    ``deterministic=False`` sets the threads only: the library in a user's process leaves its
+    seeds and kernels alone where nothing asked for repeatability (async mode).
     """
-    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     cores = os.cpu_count() or 2
     n = threads if threads > 0 else max(1, cores // 2 if share else cores)
     torch.set_num_threads(n)
-    torch.manual_seed(seed)
-    torch.use_deterministic_algorithms(True, warn_only=False)
-    torch.backends.cudnn.benchmark = False
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.manual_seed(seed)
+        torch.use_deterministic_algorithms(True, warn_only=False)
+        torch.backends.cudnn.benchmark = False
     return resolve_device(device)
 
 

@@ -3,8 +3,8 @@ import pytest
 
 from shared.config import TrackerConfig
 from shared.distance import cosine_distance_np
-from tracker_proc.association import min_cost_matching
-from tracker_proc.tracker import Tracker
+from tracker_proc.trackers.association import min_cost_matching
+from tracker_proc.trackers.paper import PaperTracker
 
 
 def unit(*rows):
@@ -63,10 +63,15 @@ def test_threshold_is_inclusive():
 
 
 def step(tr, frame, descs):
+    """The id each detection was given (0: none yet)."""
     d = unit(*descs) if descs else np.zeros((0, 2), dtype=np.float32)
     boxes = np.tile([1.0, 1.0, 10.0, 20.0], (len(d), 1))
     patches = np.zeros((len(d), 4, 4, 3), dtype=np.uint8)
-    return tr.update(frame, boxes, d, patches)
+    return tr.update(frame, boxes, d, patches).ids.tolist()
+
+
+def Tracker(config=None):
+    return PaperTracker(config or TrackerConfig(min_length=1))
 
 
 def test_unmatched_detections_start_tracks_and_matches_keep_ids():
@@ -97,8 +102,24 @@ def test_matching_uses_most_recent_patch():
         assert step(tr, f, [[np.cos(a), np.sin(a)]]) == [1]
 
 
+def test_ids_count_confirmed_tracks_only():
+    """A track takes its id at its min_length-th patch: one erased as too short takes none, so
+    the ids of the results run 1, 2, ... and the online rows start with the id."""
+    tr = PaperTracker(TrackerConfig(min_length=3))
+    assert step(tr, 1, [[1, 0], [0, 1]]) == [0, 0]
+    out = tr.update(2, np.tile([1.0, 1.0, 10.0, 20.0], (1, 1)), unit([0, 1]),
+                    np.zeros((1, 4, 4, 3), np.uint8))
+    assert out.ids.tolist() == [0] and out.online.shape == (0, 6)
+    assert step(tr, 3, [[0, 1]]) == [1]  # the second track's third patch; the first ends
+    boxes = np.array([[5.0, 6.0, 10.0, 20.0], [1.0, 2.0, 3.0, 4.0]])
+    out = tr.update(4, boxes, unit([1, 0.01], [0, 1]), np.zeros((2, 4, 4, 3), np.uint8))
+    assert out.ids.tolist() == [0, 1]  # [1, 0] starts a new track: the first one ended
+    assert out.online.tolist() == [[1.0, 2.0, 3.0, 4.0, 1.0, 1.0]]  # box, id, detection
+    assert {r[1] for r in tr.results()} == {1}
+
+
 def test_short_tracks_are_erased_from_results():
-    tr = Tracker(TrackerConfig(min_length=3))
+    tr = PaperTracker(TrackerConfig(min_length=3))
     step(tr, 1, [[1, 0], [0, 1]])
     step(tr, 2, [[1, 0]])
     step(tr, 3, [[1, 0]])
@@ -126,7 +147,7 @@ def test_matching_shapes(n_tracks, n_dets):
 def test_an_ended_track_lets_go_of_its_patch():
     """Only live tracks are matched: an ended one keeps its rows and no patch or descriptor,
     so a long run's memory does not grow with every track ever started (benchmarks/soak.py)."""
-    tr = Tracker(TrackerConfig(min_length=1))
+    tr = PaperTracker(TrackerConfig(min_length=1))
     big = np.ones((2, 64, 64, 3), np.uint8)
     tr.update(1, np.ones((2, 4)), unit([1, 0], [0, 1]), big)
     tr.update(2, np.zeros((0, 4)), np.zeros((0, 2), np.float32), big[:0])

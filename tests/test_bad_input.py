@@ -53,10 +53,13 @@ def assets(tmp_path_factory) -> dict[str, Path]:
 
 
 def run_tracker(seq: Path, out: Path, weights: Path) -> subprocess.CompletedProcess:
+    """The paper's tracker: its rows are the detections' own, so a partial run's rows are a
+    subset of the clean run's (the hybrid tracker's are smoothed over what it saw)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run(
         [sys.executable, "-m", "tracker_proc", "--seq", str(seq), "--out", str(out),
-         "--weights", str(weights), "--threads", "1", "--precision", "fp32", "--device", "cpu"],
+         "--weights", str(weights), "--threads", "1", "--precision", "fp32", "--device", "cpu",
+         "--tracker", "paper"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
 
 
@@ -307,7 +310,7 @@ class _ClosedSink:
 def test_a_scoring_failure_keeps_run_json_and_closes_the_sinks(assets, tmp_path, monkeypatch):
     import tracker_proc.run as run
     from tracker_proc.describer import HotSwapDescriber
-    from tracker_proc.motio import load_sequence
+    from tracker_proc.sources.folder import load_sequence
 
     def broken(gt, res):
         raise ValueError("scoring broke")
@@ -325,11 +328,11 @@ def test_a_scoring_failure_keeps_run_json_and_closes_the_sinks(assets, tmp_path,
 
 def test_a_stop_during_the_noise_fit_keeps_the_rows_smoothed_without_it(assets, tmp_path,
                                                                         monkeypatch):
-    import tracker_proc.hybrid as hybrid
     import tracker_proc.run as run
+    import tracker_proc.trackers.hybrid as hybrid
     from shared.config import HybridConfig
     from tracker_proc.describer import HotSwapDescriber
-    from tracker_proc.motio import load_sequence
+    from tracker_proc.sources.folder import load_sequence
 
     def stopped(*args, **kwargs):
         raise KeyboardInterrupt

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from tools.synth import make_sequence
-from tracker_proc.motio import load_sequence
+from tracker_proc.sources.folder import load_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("experiments", ROOT / "benchmarks" /

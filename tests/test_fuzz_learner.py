@@ -40,8 +40,8 @@ from shared.archs import arch_spec
 from shared.digest import state_digest
 from shared.weights import load_pretrained
 from tools.synth import make_sequence
-from tracker_proc.motio import load_sequence
 from tracker_proc.patches import crop_patches
+from tracker_proc.sources.folder import load_sequence
 
 ARCH = "alexnet3"
 SPEC = arch_spec(ARCH)

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from delta_tracking.replay import platform_note
 from shared import protocol as P
 from shared.runtime import float_platform
 from tools.golden import LOSS_RTOL, UPDATE_RTOL, compare, sketch, summarize
-from tools.replay import platform_note
-from tracker_proc.recording import Record, Recorder, fingerprint, read_recording
+from tracker_proc.sinks.recording import Record, Recorder, fingerprint, read_recording
 
 REF = {"w": np.linspace(-1, 1, 5000, dtype=np.float32).reshape(50, 100),
        "b": np.zeros(50, np.float32)}

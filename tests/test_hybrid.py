@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from shared.config import HybridConfig
-from tracker_proc.appearance import AdaptiveGate, AppearanceMemory
-from tracker_proc.hybrid import (
+from tracker_proc.trackers import FrameTracks
+from tracker_proc.trackers.appearance import AdaptiveGate, AppearanceMemory
+from tracker_proc.trackers.hybrid import (
     CONFIRMED,
     TENTATIVE,
     HybridTracker,
@@ -27,14 +28,20 @@ def _desc(k: int) -> np.ndarray:
     return d
 
 
-def _frame(tracker: HybridTracker, frame: int, objects: list[tuple[int, float, float]],
-           scores: list[float] | None = None) -> list[int]:
+def _update(tracker: HybridTracker, frame: int, objects: list[tuple[int, float, float]],
+            scores: list[float] | None = None) -> FrameTracks:
     """``objects``: (appearance k, x, y) of 20 x 40 boxes."""
     boxes = np.array([[x, y, 20.0, 40.0] for _, x, y in objects]).reshape(-1, 4)
     desc = np.stack([_desc(k) for k, _, _ in objects]) if objects else np.zeros((0, DIM))
     patches = np.zeros((len(objects), 2, 2, 3), np.uint8)
     return tracker.update(frame, boxes, desc, patches,
                           None if scores is None else np.array(scores))
+
+
+def _frame(tracker: HybridTracker, frame: int, objects: list[tuple[int, float, float]],
+           scores: list[float] | None = None) -> list[int]:
+    """The id each detection was given (0: none, or a track not confirmed yet)."""
+    return _update(tracker, frame, objects, scores).ids.tolist()
 
 
 def test_scores_split_confident_weak_and_ignored():
@@ -63,6 +70,27 @@ def test_tracks_are_confirmed_after_min_hits_and_only_confirmed_ones_are_reporte
     assert [r[0] for r in tr.results()] == [1, 2, 3]  # its tentative frames count too
 
 
+def test_ids_count_confirmed_tracks_and_online_rows_are_the_filtered_boxes():
+    """A track takes its id when it is confirmed: one that ended tentative takes none, so the
+    next confirmed track is 2, not 3. The online rows are the confirmed tracks matched in the
+    frame, with the Kalman filter's box after the match (the detection's without
+    filtered_boxes)."""
+    for filtered in (True, False):
+        tr = HybridTracker(HybridConfig(min_hits=2, filtered_boxes=filtered), frame_rate=10)
+        assert _frame(tr, 1, [(0, 100, 50), (1, 300, 50)]) == [0, 0]
+        assert _frame(tr, 2, [(0, 102, 50)]) == [1]  # the other ended tentative
+        out = _update(tr, 3, [(2, 500, 50), (0, 104, 51)])
+        assert out.ids.tolist() == [0, 1] and out.online.shape == (1, 6)
+        assert out.online[0, 4:].tolist() == [1, 1]  # id 1, detection 1
+        box = out.online[0, :4]
+        if filtered:
+            assert box.tolist() == pytest.approx(tr.live[0].predicted_box.tolist())
+            assert box.tolist() != [104, 51, 20, 40]
+        else:
+            assert box.tolist() == [104, 51, 20, 40]
+        assert _frame(tr, 4, [(2, 502, 50), (0, 106, 50)]) == [2, 1]
+
+
 def test_a_tentative_track_ends_at_its_first_miss():
     tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
     _frame(tr, 1, [(0, 100, 50)])
@@ -78,7 +106,7 @@ def test_an_ended_track_lets_go_of_its_patches():
     assert len(tr.live[0].memory) == 1
     _frame(tr, 2, [(0, 100, 50)])
     _frame(tr, 3, [(0, 100, 50)])
-    assert [t.track_id for t in tr.ended] == [2]
+    assert [t.track_id for t in tr.ended] == [2]  # both confirmed by frame 1, in order
     assert len(tr.ended[0].memory) == 0 and tr.ended[0].memory.template.size == 0
     assert [r[:2] for r in tr.results() if r[1] == 2] == [(1, 2)]  # still reported
 
@@ -97,14 +125,15 @@ def test_confirmed_tracks_coast_max_lost_seconds_then_end():
 def test_an_occluded_track_coasts_on_its_velocity_and_is_reidentified():
     tr = HybridTracker(HybridConfig(max_lost_s=1.0), frame_rate=10)
     ids = [_frame(tr, f, [(0, 10 + 5 * f, 50), (1, 300, 50)]) for f in range(1, 9)]
+    assert ids[2] == [1, 2]  # confirmed at their third match
     for f in range(9, 15):  # object 0 hidden for 6 frames, still walking
         ids.append(_frame(tr, f, [(1, 300, 50)]))
-        coasting = next(t for t in tr.live if t.track_id == ids[0][0])
+        coasting = next(t for t in tr.live if t.track_id == 1)
         # Its prediction walks on (last seen at x = 50): it coasts, it does not stand still.
         assert 50 + 2 * (f - 8) < coasting.predicted_box[0] < 10 + 5 * f + 3
     ids.append(_frame(tr, 15, [(0, 10 + 5 * 15, 50), (1, 300, 50)]))
-    assert ids[-1] == ids[0]  # same identities after the occlusion
-    rows = [r for r in tr.results() if r[1] == ids[0][0]]
+    assert ids[-1] == [1, 2]  # same identities after the occlusion
+    rows = [r for r in tr.results() if r[1] == 1]
     assert [r[0] for r in rows] == list(range(1, 16))  # the gap is filled in the results
     for f, _, x, *_ in rows[2:]:  # smoothed boxes follow the walk, through the gap too
         assert x == pytest.approx(10 + 5 * f, abs=1.0)
@@ -124,10 +153,11 @@ def test_fitted_noise_smooths_a_jittered_walk_closer_to_the_truth():
         assert rows[:, 0].tolist() == list(range(1, 81))
         truth = np.column_stack([10 + 3 * np.arange(80), np.full(80, 50)])
         errors[fit] = np.abs(rows[:, 2:4] - truth).mean()
+        noise = tr.smoothing_noise
         if fit:
-            assert tr.report_motion.process_scale < 0.5 < 1.0 < tr.report_motion.measurement_scale
+            assert noise["process_scale"] < 0.5 < 1.0 < noise["measurement_scale"]
         else:
-            assert tr.report_motion is tr.motion
+            assert noise == {"process_scale": 1.0, "measurement_scale": 1.0}
     assert errors[True] < 0.6 * errors[False]
 
 
@@ -155,7 +185,7 @@ def test_a_frame_whose_update_was_stopped_is_not_reported(smooth, monkeypatch):
     def stopped(*_a, **_k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("tracker_proc.hybrid.min_cost_matching", stopped)
+    monkeypatch.setattr("tracker_proc.trackers.hybrid.min_cost_matching", stopped)
     with pytest.raises(KeyboardInterrupt):
         _frame(tr, 6, [(0, 106, 50)])
     assert sorted({r[0] for r in tr.results()}) == [1, 2, 3, 4, 5]
@@ -167,8 +197,8 @@ def test_a_stopped_update_reports_no_track_twice_and_none_it_confirmed(monkeypat
     tr = HybridTracker(HybridConfig(min_hits=3, max_lost_s=0.1), frame_rate=10)  # 1 frame
     for f in (1, 2):
         _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
-    _frame(tr, 3, [(0, 100, 50)])  # confirms track 1; track 2, tentative, ends
-    _frame(tr, 4, [(0, 100, 50), (1, 300, 50)])  # a new tentative track 3
+    _frame(tr, 3, [(0, 100, 50)])  # confirms track 1; the other, tentative, ends
+    _frame(tr, 4, [(0, 100, 50), (1, 300, 50)])  # a new tentative track, T
     _frame(tr, 5, [(1, 300, 50)])  # track 1 misses once
     real_end = HybridTracker._end
 
@@ -177,25 +207,23 @@ def test_a_stopped_update_reports_no_track_twice_and_none_it_confirmed(monkeypat
         raise KeyboardInterrupt
 
     monkeypatch.setattr(HybridTracker, "_end", end_then_stop)
-    with pytest.raises(KeyboardInterrupt):  # frame 6: track 1 ends, track 3 would be confirmed
+    with pytest.raises(KeyboardInterrupt):  # frame 6: track 1 ends, T would be confirmed
         _frame(tr, 6, [(1, 300, 50)])
     assert [t.track_id for t in tr.ended] == [1] and 1 in [t.track_id for t in tr.live]
     rows = tr.results()
     assert len(rows) == len(set((r[0], r[1]) for r in rows))  # no row twice
-    assert {r[1] for r in rows} == {1}  # track 3 was confirmed in the stopped frame only
+    assert {r[1] for r in rows} == {1}  # T was confirmed in the stopped frame only
 
 
 def test_labels_name_confirmed_tracks_only_and_not_weak_detections():
-    tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
-    labels = []
-    for f in (1, 2, 3):
-        _frame(tr, f, [(0, 100 + 2 * f, 50)])
-        labels.append(tr.last_labels)
+    tr = HybridTracker(HybridConfig(min_hits=3, label_tracks=True), frame_rate=10)
+    labels = [_update(tr, f, [(0, 100 + 2 * f, 50)]).labels for f in (1, 2, 3)]
     assert labels == [[0], [0], [1]]  # tentative, tentative, confirmed by this match
-    _frame(tr, 4, [(0, 108, 50), (1, 300, 50)], scores=[0.3, 0.9])
-    assert tr.last_labels == [0, 0]  # weak (only placed the box); a new, tentative track
-    _frame(tr, 5, [(0, 110, 50)])
-    assert tr.last_labels == [1]
+    out = _update(tr, 4, [(0, 108, 50), (1, 300, 50)], scores=[0.3, 0.9])
+    assert out.labels == [0, 0] and out.ids.tolist() == [1, 0]  # weak; a new tentative track
+    assert _update(tr, 5, [(0, 110, 50)]).labels == [1]
+    # Without label_tracks the learner is told nothing.
+    assert _update(HybridTracker(HybridConfig()), 1, [(0, 100, 50)]).labels is None
 
 
 def test_the_overlap_only_stage_gates_before_solving():
@@ -208,7 +236,7 @@ def test_the_overlap_only_stage_gates_before_solving():
     for f in range(1, 6):
         tr.update(f, boxes, desc, patches, np.array([0.9, 0.9]))
     weak = np.array([[118.0, 100, 40, 80], [143, 100, 40, 80]])
-    assert tr.update(6, weak, desc, patches, np.array([0.3, 0.3])) == [1, 2]
+    assert tr.update(6, weak, desc, patches, np.array([0.3, 0.3])).ids.tolist() == [1, 2]
 
 
 def test_appearance_keeps_two_crossing_objects_apart():

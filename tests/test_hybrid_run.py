@@ -16,7 +16,7 @@ import pytest
 
 from tools.synth import make_sequence
 from tracker_proc.boxes import box_iou
-from tracker_proc.motio import read_mot_file
+from tracker_proc.motformat import read_mot_file
 
 ROOT = Path(__file__).resolve().parent.parent
 NAME = "SYNTH-OCC"

@@ -20,12 +20,12 @@ from pathlib import Path
 
 import pytest
 
+from delta_tracking.replay import message_type
 from shared.digest import state_digest
 from shared.weights import load_pretrained
 from tools.golden import compare, summarize
-from tools.replay import message_type
 from tools.synth import make_sequence
-from tracker_proc.recording import read_recording
+from tracker_proc.sinks.recording import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "golden" / "synth_run.json"
@@ -34,6 +34,7 @@ SEQ_ARGS = {"name": "SYNTH-G", "num_frames": 40, "num_objects": 6, "seed": 3,
             "det_miss_rate": 0.0, "false_positive_rate": 0.0}
 
 pytestmark = pytest.mark.slow
+PAPER_FP32 = ("--tracker", "paper", "--precision", "fp32")
 
 
 def env() -> dict:
@@ -57,9 +58,13 @@ def seq_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def recorded_run(seq_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run1")
-    # float32: the golden file is compared on any CPU, and bfloat16 is taken only on some.
+    # float32: the golden file is compared on any CPU, and bfloat16 is taken only on some. The
+    # paper's tracker: its rows are the detections' own, so the results files it pins exactly
+    # depend on the floats only through association (the wire is the same for both trackers;
+    # the hybrid one's determinism: test_default_precision_runs_are_byte_identical,
+    # tests/test_api.py).
     launch("--seq", str(seq_dir), "--out", str(out), "--record", str(out / "run.rec"),
-           "--precision", "fp32")
+           *PAPER_FP32)
     return out
 
 
@@ -84,7 +89,7 @@ def test_learner_publishes_and_tracker_swaps_between_frames(recorded_run):
     # Where the time went (machine-dependent, so only its shape is checked).
     assert len(report["swap_ms"]) == len(swaps) and len(report["swap_delay_ms"]) >= len(swaps)
     assert set(report["stage_ms"]) == {"decode", "crop", "wire", "learner_wait", "swap",
-                                       "redescribe", "trim", "describe", "associate"}
+                                       "redescribe", "trim", "describe", "associate", "sinks"}
     assert {"p50", "p99", "marked_p50", "unmarked_p50"} <= set(report["frame_ms"])
     patches = report["detections"] - report["empty_boxes"]
     assert patches > 0 and report["wire_bytes"] > patches * 227 * 227 * 3
@@ -102,7 +107,7 @@ def test_recording_holds_published_weights(recorded_run):
 
 
 def test_two_deterministic_runs_are_byte_identical(recorded_run, seq_dir, tmp_path):
-    launch("--seq", str(seq_dir), "--out", str(tmp_path), "--precision", "fp32")
+    launch("--seq", str(seq_dir), "--out", str(tmp_path), *PAPER_FP32)
     name = f"{SEQ_ARGS['name']}.txt"
     assert (tmp_path / name).read_bytes() == (recorded_run / name).read_bytes()
     assert run_json(tmp_path)["swaps"] == run_json(recorded_run)["swaps"]
@@ -152,8 +157,8 @@ def _corrupt_first_weights(src: Path, dst: Path) -> int:
 def test_corrupted_recording_reports_first_divergence(recorded_run, tmp_path):
     bad = tmp_path / "bad.rec"
     index = _corrupt_first_weights(recorded_run / "run.rec", bad)
-    proc = subprocess.run([sys.executable, "-m", "tools.replay", str(bad), "--side", "learner"],
-                          env=env(), capture_output=True, text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(bad), "--side",
+                           "learner"], env=env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1
     assert f"first divergence at record {index} (l2t" in proc.stderr
     assert "digest: recorded '000000" in proc.stderr
@@ -300,7 +305,7 @@ def test_tracker_survives_its_learner_at_a_chosen_frame(fault, recorded_run, seq
         t0 = time.monotonic()
         tracker = subprocess.run(
             [sys.executable, "-m", "tracker_proc", "--seq", str(seq_dir), "--out",
-             str(tmp_path), "--endpoint", endpoint, "--threads", "1", "--precision", "fp32"],
+             str(tmp_path), "--endpoint", endpoint, "--threads", "1", *PAPER_FP32],
             env=env(), capture_output=True, text=True, timeout=300)
         assert tracker.returncode == 0, tracker.stderr
         assert tracker.stderr.count("learner lost") == 1  # logged once

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracker_proc.kalman import (
+from tracker_proc.trackers.kalman import (
     CHI2_95_4DOF,
     ConstantVelocity,
     cxcywh_to_xywh,

@@ -1,5 +1,6 @@
-"""The package rule: the tracker and the learner never import each other, and ``shared/`` (what
-both import) imports neither of them nor the tools."""
+"""The package rule: the tracker and the learner never import each other, ``shared/`` (what
+both import) imports neither of them, the library (``delta_tracking``) starts the learner as a
+process and never imports it, and nothing installed imports ``tools/`` (not installed)."""
 
 from __future__ import annotations
 
@@ -9,11 +10,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("shared", "tracker_proc", "learner_proc", "tools")
+INSTALLED = ("delta_tracking", "shared", "tracker_proc", "learner_proc")
 FORBIDDEN = {
-    "tracker_proc": {"learner_proc", "tools"},
-    "learner_proc": {"tracker_proc", "tools"},
-    "shared": {"tracker_proc", "learner_proc", "tools"},
+    "tracker_proc": {"learner_proc", "delta_tracking", "tools", "launch"},
+    "learner_proc": {"tracker_proc", "delta_tracking", "tools", "launch"},
+    "shared": {"tracker_proc", "learner_proc", "delta_tracking", "tools", "launch"},
+    "delta_tracking": {"learner_proc", "tools", "launch"},
 }
 
 
@@ -47,10 +49,11 @@ def test_package_never_imports_the_other_side(package):
         assert not bad, f"{path.relative_to(ROOT)} imports {', '.join(sorted(bad))}"
 
 
-def test_every_package_is_installed():
+def test_every_package_is_installed_and_the_tools_are_not():
     text = (ROOT / "pyproject.toml").read_text()
-    for package in PACKAGES:
+    for package in INSTALLED:
         assert f'"{package}"' in text, f"{package} is missing from pyproject.toml"
+    assert '"tools' not in text and "py-modules" not in text  # a top-level tools, launch
 
 
 def test_the_learner_logs_through_one_function():

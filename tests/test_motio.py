@@ -2,15 +2,9 @@ import numpy as np
 import pytest
 
 from tools.synth import make_sequence
-from tracker_proc.motio import (
-    MotFormatError,
-    find_sequences,
-    load_detections,
-    load_sequence,
-    read_mot_file,
-    write_results,
-)
+from tracker_proc.motformat import MotFormatError, load_detections, read_mot_file, write_results
 from tracker_proc.patches import box_pixels, crop_patches
+from tracker_proc.sources.folder import find_sequences, load_sequence
 
 
 def test_read_mot_file_pads_and_parses(tmp_path):

@@ -37,7 +37,7 @@ from shared.archs import arch_spec
 from shared.digest import state_digest
 from shared.weights import load_pretrained
 from tools.synth import make_sequence
-from tracker_proc.recording import read_recording
+from tracker_proc.sinks.recording import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = arch_spec("alexnet3")

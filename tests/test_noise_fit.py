@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tracker_proc.kalman import ConstantVelocity, track_rows
-from tracker_proc.noise_fit import fit_noise, negative_log_likelihood
+from tracker_proc.trackers.kalman import ConstantVelocity, track_rows
+from tracker_proc.trackers.noise_fit import fit_noise, negative_log_likelihood
 
 
 def _simulate(model: ConstantVelocity, n_tracks: int, length: int, seed: int,

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from test_integration import launch
 
+from delta_tracking.supervisor import LearnerSupervisor, backoff_delay
 from shared.digest import state_digest
 from shared.weights import load_pretrained
-from tools.supervisor import LearnerSupervisor, backoff_delay
 from tools.synth import make_sequence
 
 # Enough frames after the restart for the resumed learner's fresh buffers (L = 19) to fill and
@@ -20,7 +20,9 @@ from tools.synth import make_sequence
 SEQ_ARGS = {"name": "SYNTH-R", "num_frames": 64, "num_objects": 5, "seed": 3,
             "det_miss_rate": 0.0, "false_positive_rate": 0.0}
 FAULT, LAG = 26, 8
-FLAGS = ("--precision", "fp32", "--checkpoint-every", "1")
+# The paper's tracker: rows before the fault are its detections' own, equal to the whole run's
+# (the hybrid one smooths each track over frames after the fault too).
+FLAGS = ("--tracker", "paper", "--precision", "fp32", "--checkpoint-every", "1")
 
 pytestmark = pytest.mark.slow
 
@@ -148,7 +150,7 @@ def test_no_restart_once_the_run_is_being_stopped(signalled):
 def test_a_restarted_learner_appends_to_the_trace(tmp_path):
     from learner_proc.__main__ import _open_trace, _trace_writer
     from learner_proc.learner import StepReport
-    from tracker_proc.plots import read_trace
+    from tracker_proc.sinks.plots import read_trace
 
     path = tmp_path / "learner_trace.jsonl"
     path.write_text("stale line of an earlier run\n")

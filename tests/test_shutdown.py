@@ -181,10 +181,10 @@ class FakeChild:
 def shutdown_of(monkeypatch):
     """A ``launch._Shutdown`` whose children are :class:`FakeChild`; the test process's own
     signal handlers are put back afterwards."""
-    import launch
+    from delta_tracking import launch, learner
 
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    monkeypatch.setattr(launch.subprocess, "Popen", FakeChild)
+    monkeypatch.setattr(learner.subprocess, "Popen", FakeChild)
     yield launch._Shutdown
     for s, handler in saved.items():
         signal.signal(s, handler)

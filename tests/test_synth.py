@@ -12,7 +12,8 @@ import pytest
 
 from tools.synth import main, make_sequence
 from tracker_proc.boxes import box_iou
-from tracker_proc.motio import load_sequence, read_mot_file
+from tracker_proc.motformat import read_mot_file
+from tracker_proc.sources.folder import load_sequence
 
 W, H, T = 480, 320, 60
 

@@ -14,13 +14,15 @@ import pytest
 from shared.weights import load_pretrained
 from tools.render_video import render_sequence
 from tools.synth import make_sequence
-from tracker_proc import detector as D
 from tracker_proc.boxes import box_iou
 from tracker_proc.describer import HotSwapDescriber
-from tracker_proc.draw import Annotator, FrameView, id_colour
-from tracker_proc.motio import MotFormatError, load_sequence, read_mot_file
+from tracker_proc.motformat import MotFormatError, read_mot_file
 from tracker_proc.run import track_sequence
-from tracker_proc.video import VideoSequence
+from tracker_proc.sinks import FrameView
+from tracker_proc.sinks.annotate import Annotator, id_colour
+from tracker_proc.sources import detectors as D
+from tracker_proc.sources.folder import load_sequence
+from tracker_proc.sources.video import VideoSequence
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES, W, H = 60, 480, 320
@@ -117,7 +119,10 @@ def test_torchvision_detector_returns_person_rows():
 
 
 def _view(frame, boxes, ids):
-    return FrameView(frame, np.full((H, W, 3), 90, np.uint8), np.asarray(boxes, float), ids,
+    """Detection ``d`` with id ``ids[d]`` > 0 is an online row with the detection's box."""
+    boxes = np.asarray(boxes, float)
+    online = np.array([[*boxes[d], i, d] for d, i in enumerate(ids) if i]).reshape(-1, 6)
+    return FrameView(frame, np.full((H, W, 3), 90, np.uint8), boxes, np.asarray(ids), online,
                      np.zeros(len(ids)), 7.5, 3, 2)
 
 
@@ -134,10 +139,16 @@ def test_annotated_video_has_every_frame(tmp_path):
     assert (count, size) == (20, (W, H))
     pngs = sorted((tmp_path / "png").glob("*.png"))
     assert [p.name for p in pngs[:2]] == ["000001.png", "000002.png"] and len(pngs) == 20
-    # From its 12th frame a track is drawn in its own colour, with a trail and its id.
+    # A reported track is drawn in its own colour, with a trail and its id; a detection of no
+    # reported track thin, in grey.
     last = cv2.imread(str(pngs[-1]))
     assert (last == id_colour(1)).all(axis=2).sum() > 100
     assert id_colour(1) != id_colour(2)
+    sink = Annotator(None, tmp_path / "thin", fps=10)
+    sink.on_frame(_view(1, [[10, 20, 40, 90]], [0]))
+    img = cv2.imread(str(tmp_path / "thin" / "000001.png"))
+    assert not (img == id_colour(1)).all(axis=2).any()
+    assert (img == (160, 160, 160)).all(axis=2).sum() > 100
 
 
 def test_a_live_source_stops_on_ctrl_c_with_results(synth, tmp_path):
@@ -173,7 +184,7 @@ def test_video_run_with_detector_writes_results_video_and_plots(synth, tmp_path)
     assert proc.returncode == 0, proc.stderr
     report = json.loads((out / "synth.run.json").read_text())
     assert report["frames"] == 30 and report["detections"] > 0
-    assert {"decode", "detect", "crop", "describe", "associate", "draw"} <= set(
+    assert {"decode", "detect", "crop", "describe", "associate", "sinks"} <= set(
         report["stage_ms"])
     assert report["metrics"]["GT_Dets"] > 0 and (out / "synth.txt").exists()
     cap = cv2.VideoCapture(str(out / "a.mp4"))
@@ -184,7 +195,7 @@ def test_video_run_with_detector_writes_results_video_and_plots(synth, tmp_path)
 
 def test_plots_of_a_learning_run(tmp_path):
     pytest.importorskip("matplotlib")
-    from tracker_proc.plots import cost_split, learning_figure, read_trace
+    from tracker_proc.sinks.plots import cost_split, learning_figure, read_trace
 
     trace = tmp_path / "trace.jsonl"
     trace.write_text("".join(json.dumps({"stream": "s", "seq": "A", "frame": f,
@@ -203,9 +214,8 @@ def test_plots_of_a_learning_run(tmp_path):
 
 
 def test_launch_passes_the_video_flags_on(synth, tmp_path):
-    import launch
-    from tracker_proc.sinks import output_flags
-    from tracker_proc.video import video_flags
+    from delta_tracking import launch
+    from tracker_proc.options import output_flags, video_flags
 
     seq_dir, video = synth
     det = str(seq_dir / "det" / "det.txt")
@@ -229,7 +239,7 @@ def _video_args(video, **kw):
 
 
 def test_a_malformed_gt_of_a_video_stops_before_tracking(synth, tmp_path):
-    from tracker_proc.video import open_videos
+    from tracker_proc.options import open_videos
 
     _, video = synth
     gt = tmp_path / "gt.txt"
@@ -239,7 +249,7 @@ def test_a_malformed_gt_of_a_video_stops_before_tracking(synth, tmp_path):
 
 
 def test_an_unwritable_video_path_stops_before_tracking(synth, tmp_path):
-    from tracker_proc.draw import OutputError
+    from tracker_proc.sinks.annotate import OutputError
 
     seq_dir, _ = synth
     (tmp_path / "file").write_text("")
@@ -278,7 +288,7 @@ def test_a_truncated_video_file_is_warned_and_recorded(tmp_path, capsys):
 
 
 def test_a_videos_det_file_is_vetted_as_a_folders(synth, tmp_path):
-    from tracker_proc.video import open_videos
+    from tracker_proc.options import open_videos
 
     _, video = synth
     det = tmp_path / "det.txt"
@@ -311,7 +321,7 @@ def test_two_sources_of_one_name_are_refused_before_tracking(synth, tmp_path):
     assert f"error: {video} and {other} are both named 'synth'" in proc.stderr
     assert not out.exists() or not list(out.iterdir())
     # A folder whose seqinfo.ini names it like a video (seqinfo's name, not the folder's).
-    from tracker_proc.motio import sequence_name
+    from tracker_proc.sources.folder import sequence_name
     assert sequence_name(seq_dir) == "synth"
     assert "are both named 'synth'" in duplicate_name([("synth", str(seq_dir)),
                                                        ("synth", str(video))])

@@ -7,7 +7,7 @@ instead of AVX-512, say), so the learner's weights, losses and descriptors move 
 bits, and so do the digests over them. Everything else must not move at all. A summary
 therefore keeps, per message:
 
-- ``fingerprint``: the whole message's bytes (:func:`tracker_proc.recording.fingerprint`),
+- ``fingerprint``: the whole message's bytes (:func:`tracker_proc.sinks.recording.fingerprint`),
   compared only when both sides ran on the same float platform;
 - ``exact``: what must be equal everywhere. Every tracker message (patches and detector boxes
   are integers and inputs), every results file, and the header of every learner message minus
@@ -33,9 +33,9 @@ from collections.abc import Mapping
 import msgpack
 import numpy as np
 
+from delta_tracking.replay import message_type
 from shared import protocol as P
-from tools.replay import message_type
-from tracker_proc.recording import Record
+from tracker_proc.sinks.recording import Record
 
 SKETCH_BUCKETS = 64
 UPDATE_RTOL = 1e-2  # of the norm of a tensor's change from the reference

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import cv2
 
-from tracker_proc.draw import open_video_writer
-from tracker_proc.motio import load_sequence
+from tracker_proc.sinks.annotate import open_video_writer
+from tracker_proc.sources.folder import load_sequence
 
 
 def render_sequence(seq_dir: str | Path, out: str | Path, max_frames: int | None = None) -> int:

@@ -7,7 +7,7 @@ smooth random walks, bounce off the borders, cross each other (drawn in depth or
 keeps both), and may walk in late or walk out early. Detections are the ground-truth boxes with
 jitter, misses and false positives.
 
-The folder written follows :mod:`tracker_proc.motio`::
+The folder written follows :mod:`tracker_proc.sources.folder`::
 
     NAME/img1/000001.jpg ...      JPEG, quality 95
     NAME/det/det.txt              frame,-1,x,y,w,h,score,-1,-1,-1
@@ -381,7 +381,7 @@ def make_sequence(
     Returns
     -------
     Path
-        The sequence folder, loadable with :func:`tracker_proc.motio.load_sequence`.
+        The sequence folder, loadable with :func:`tracker_proc.sources.folder.load_sequence`.
 
     Raises
     ------

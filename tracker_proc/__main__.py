@@ -3,100 +3,21 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import signal
 import sys
 from pathlib import Path
 
-from shared.archs import ARCHS
-from shared.config import HybridConfig, TrackerConfig
-from shared.runtime import PRECISIONS, configure_torch, float_platform, resolve_precision
-from tracker_proc.sinks import add_output_args
-from tracker_proc.video import add_video_args, check_video_args
-
-
-def add_tracker_args(p: argparse.ArgumentParser, seq_required: bool = True) -> None:
-    """Flags shared by ``python -m tracker_proc`` and ``launch.py``."""
-    p.add_argument("--seq", nargs="+", action="extend", required=seq_required, metavar="DIR",
-                   help="MOTChallenge sequence folder(s), or folder(s) of sequences; run one "
-                        "after the other, the model reset to pretrained before each")
-    p.add_argument("--out", default="out", metavar="DIR",
-                   help="where <sequence>.txt (and .metrics.json, .run.json) go (default: out)")
-    p.add_argument("--model", default="alexnet3", choices=sorted(ARCHS),
-                   help="descriptor CNN: AlexNet conv features (default, as in the paper) or "
-                        "VGG-16's")
-    p.add_argument("--mode", default="deterministic", choices=["deterministic", "async"],
-                   help="deterministic: results are a pure function of inputs, flags and seed "
-                        "(weights finished at frame t are applied at frame t+LAG); async: the "
-                        "tracker never waits, observations are dropped when the learner lags "
-                        "(default: deterministic)")
-    p.add_argument("--lag", type=int, default=8,
-                   help="deterministic mode: frames the tracker may run ahead of the learner "
-                        "(default: 8)")
-    p.add_argument("--max-frames", type=int, default=None, metavar="N",
-                   help="stop each sequence after N frames (scored on those frames)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed for torch and random negatives (default: 0)")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
-                   help="where the CNNs run (default auto: CUDA when available)")
-    p.add_argument("--weights", metavar="PATH",
-                   help="pretrained weights to start from: .npz of torchvision 'features' "
-                        "tensors or a torchvision .pth; default: ImageNet, fetched and cached")
-    p.add_argument("--threads", type=int, default=0,
-                   help="torch threads per process (default 0: half the cores with a learner, "
-                        "all of them without)")
-    p.add_argument("--precision", default="auto", choices=PRECISIONS,
-                   help="what the CNNs compute in: auto (default) takes bfloat16 where the "
-                        "hardware has bf16 units (AMX, AVX-512 bf16, a recent GPU), float32 "
-                        "elsewhere; fp32 is exact everywhere")
-    p.add_argument("--tracker", default="paper", choices=["paper", "hybrid"],
-                   help="paper (default): the paper's appearance-only association; hybrid: the "
-                        "same descriptor with a Kalman motion model, coasting through "
-                        "occlusions and re-identifying by appearance (--hybrid-* flags)")
-    g = p.add_argument_group("hybrid tracker (--tracker hybrid)")
-    for f in dataclasses.fields(HybridConfig):
-        flag = "--hybrid-" + f.name.replace("_", "-")
-        if f.type in (bool, "bool"):
-            g.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                           help=f"{f.metadata['help']} (default: {f.default})")
-        else:
-            kind = int if f.type in (int, "int") else float
-            g.add_argument(flag, type=kind, default=f.default, metavar="X",
-                           help=f"{f.metadata['help']} (default: {f.default:g})")
-
-
-def tracker_config(args: argparse.Namespace) -> TrackerConfig | HybridConfig:
-    """The association rules the flags ask for."""
-    if args.tracker == "paper":
-        return TrackerConfig()
-    return HybridConfig(**{f.name: getattr(args, f"hybrid_{f.name}")
-                           for f in dataclasses.fields(HybridConfig)})
-
-
-def check_tracker_args(args: argparse.Namespace) -> str | None:
-    """What is wrong with the ``--hybrid-*`` values, or None."""
-    try:
-        tracker_config(args)
-    except ValueError as exc:
-        return str(exc)
-    return None
-
-
-def tracker_flags(args: argparse.Namespace) -> list[str]:
-    """``--tracker`` and the ``--hybrid-*`` flags that differ from their defaults, as a command
-    line (``launch.py`` hands them to the tracker process)."""
-    flags = ["--tracker", args.tracker]
-    for f in dataclasses.fields(HybridConfig):
-        value = getattr(args, f"hybrid_{f.name}")
-        if value == f.default:
-            continue
-        flag = "--hybrid-" + f.name.replace("_", "-")
-        if isinstance(value, bool):
-            flags.append(flag if value else "--no-" + flag[2:])
-        else:
-            flags += [flag, repr(value)]
-    return flags
+from shared.lifeline import add_lifeline_arg, watch_parent
+from shared.runtime import configure_torch, float_platform, resolve_precision
+from tracker_proc.options import (
+    add_output_args,
+    add_tracker_args,
+    add_video_args,
+    check_tracker_args,
+    check_video_args,
+    tracker_config,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -124,6 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--record", help="write every message this tracker sends and receives here")
     p.add_argument("--record-meta", default="{}", help=argparse.SUPPRESS)  # JSON, from launch.py
     p.add_argument("--learner-trace", help=argparse.SUPPRESS)  # for --plots, from launch.py
+    add_lifeline_arg(p)
     args = p.parse_args(argv)
     if not args.seq and not args.video and args.camera is None:
         p.error("give --seq, --video or --camera")
@@ -178,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _stop_on_signal)
+    if args.exit_with_parent:
+        watch_parent("tracker")
     device = configure_torch(args.device, args.threads, args.seed, share=bool(args.endpoint))
     precision, why = resolve_precision(args.precision, device)
     from torch import get_num_threads as torch_threads
@@ -187,14 +111,15 @@ def main(argv: list[str] | None = None) -> int:
     from shared.curve import ClientKeys, CurveError
     from shared.weights import WeightsError, load_pretrained
     from tracker_proc.describer import HotSwapDescriber
-    from tracker_proc.detector import DetectorError
-    from tracker_proc.draw import OutputError
     from tracker_proc.link import LearnerError, LearnerLink
-    from tracker_proc.motio import MotFormatError, find_sequences, load_sequence, sequence_name
-    from tracker_proc.plots import PlotsUnavailable
+    from tracker_proc.motformat import MotFormatError
+    from tracker_proc.options import make_sinks, open_videos, preflight, video_sources
     from tracker_proc.run import track_sequence
-    from tracker_proc.sinks import make_sinks, preflight
-    from tracker_proc.video import open_videos, source_name, video_sources
+    from tracker_proc.sinks.annotate import OutputError
+    from tracker_proc.sinks.plots import PlotsUnavailable
+    from tracker_proc.sources.detectors import DetectorError
+    from tracker_proc.sources.folder import find_sequences, load_sequence, sequence_name
+    from tracker_proc.sources.video import source_name
 
     def log(msg: str) -> None:
         print(f"[tracker] {msg}", file=sys.stderr, flush=True)
@@ -231,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     link = recorder = None
     if args.endpoint:
         if args.record:
-            from tracker_proc.recording import Recorder
+            from tracker_proc.sinks.recording import Recorder
             # The platform says where the recording replays bit for bit (docs/PROTOCOL.md §12).
             recorder = Recorder(args.record, side="tracker", stream=args.stream,
                                 meta={**json.loads(args.record_meta),
@@ -248,18 +173,16 @@ def main(argv: list[str] | None = None) -> int:
             link.connect()
         for open_seq in openers:
             seq = open_seq()
-            for note in getattr(seq, "notes", ()):  # input faults tolerated (skipped, sorted)
+            for note in seq.notes:  # input faults tolerated (skipped, sorted)
                 log(f"warning: {note}")
             try:
-                rules = tracker_config(args)
                 sinks = make_sinks(args, seq, out, several=len(openers) > 1,
                                    trace=Path(args.learner_trace) if args.learner_trace else None,
-                                   stream=args.stream, config=rules)
-                report = track_sequence(seq, describer, out, config=rules,
+                                   stream=args.stream)
+                report = track_sequence(seq, describer, out, config=tracker_config(args),
                                         link=link, max_frames=args.max_frames, sinks=sinks)
             finally:
-                if hasattr(seq, "close"):
-                    seq.close()
+                seq.close()
             reports.append(report)
             if recorder:
                 recorder.result(seq.name, report.frames, describer.version, Path(report.results))

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from shared.digest import state_digest
-from shared.models import build_model, describe, for_inference, load_state
+from shared.models import build_model, describe, for_inference, load_state, model_state
 
 
 class HotSwapDescriber:
@@ -40,6 +40,10 @@ class HotSwapDescriber:
 
     def describe(self, patches: np.ndarray) -> np.ndarray:
         return describe(self.active, patches, self.device, precision=self.precision)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The active weights, as numpy arrays by torchvision ``features`` name."""
+        return model_state(self.active)
 
     def swap(self, tensors: Mapping[str, np.ndarray], version: int, digest: str) -> bool:
         """Make ``tensors`` the active weights; returns False when they already are."""

@@ -607,6 +607,26 @@ class LearnerLink:
                 pass
         return None
 
+    def fetch_weights(self, wait: float = 10.0) -> P.Weights | None:
+        """The learner's current weights, asked for now (``get_weights``), or None when it is
+        lost or has not answered within ``wait`` seconds. What the tracker uses is unchanged:
+        the answer is kept where pushed weights wait, so the policy may still apply it later
+        (async: as the newest; deterministic: only when an ack names its version)."""
+        if self._offline:
+            return None
+        # The answer holds the version of the moment it is read, at least the newest acked.
+        floor = max(self._acks.values(), default=self.model_version)
+        received = self.stats.weights_received
+        try:
+            self._send(P.GetWeights(stream=self.hello.stream))
+            self._wait(lambda: self.stats.weights_received > received
+                       and max(self._weights, default=-1) >= floor,
+                       "weights", _Wait(wait, required=False))
+        except LearnerLost:
+            return None
+        newest = max(self._weights, default=-1)
+        return self._weights[newest] if newest >= floor else None
+
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
         """Close the sequence; returns the learner's summary, or None if it did not come in
         time (async mode waits at most ``wait`` seconds, default 2) or the learner is lost."""

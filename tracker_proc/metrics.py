@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from tracker_proc.boxes import box_iou
-from tracker_proc.motio import read_mot_file
+from tracker_proc.motformat import read_mot_file
 
 __all__ = ["evaluate", "evaluate_files"]
 
@@ -281,7 +281,7 @@ def evaluate(gt: np.ndarray, res: np.ndarray) -> dict[str, float]:
     ----------
     gt : np.ndarray
         ``(N, 10)`` ground-truth rows ``frame, id, x, y, w, h, flag, ...`` as returned by
-        :func:`tracker_proc.motio.read_mot_file`; rows with ``flag`` 0 are ignored.
+        :func:`tracker_proc.motformat.read_mot_file`; rows with ``flag`` 0 are ignored.
     res : np.ndarray
         ``(M, 10)`` tracker rows ``frame, id, x, y, w, h, conf, ...``. Either array may be
         empty.

@@ -1,4 +1,9 @@
-"""The tracker's per-sequence loop: read, crop, stream, (maybe swap), describe, associate."""
+"""The tracker's per-sequence loop: read, crop, stream, (maybe swap), describe, associate.
+
+:class:`SequenceRun` does one frame's work at a time for whoever drives it: :func:`track_sequence`
+over a :class:`~tracker_proc.sources.Source` (the command line), or :class:`delta_tracking.Tracker`
+over a user's own loop. Both get the same rows from the same inputs.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +12,11 @@ import itertools
 import json
 import sys
 import time
+from collections.abc import Iterator
 from collections.abc import Sequence as Seq
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -18,14 +25,15 @@ from shared.archs import arch_spec
 from shared.config import HybridConfig, TrackerConfig
 from shared.runtime import release_free_memory
 from tracker_proc.describer import HotSwapDescriber
-from tracker_proc.draw import FrameView
-from tracker_proc.hybrid import HybridTracker
 from tracker_proc.link import LearnerLink
 from tracker_proc.metrics import evaluate
-from tracker_proc.motio import Sequence, read_mot_file, write_results
+from tracker_proc.motformat import read_mot_file, write_results
 from tracker_proc.patches import crop_patches
+from tracker_proc.sinks import FrameView, Sink
+from tracker_proc.sinks.online import OnlineRows
+from tracker_proc.sources import Source
 from tracker_proc.stopwatch import Stopwatch
-from tracker_proc.tracker import Tracker
+from tracker_proc.trackers import FrameTracks, Row, make_tracker
 
 
 @dataclass
@@ -33,6 +41,7 @@ class SequenceReport:
     """What one sequence run produced; written next to the results as ``<name>.run.json``."""
 
     sequence: str
+    tracker: str = "hybrid"  # whose rules: "hybrid" or "paper" (tracker_proc.trackers)
     frames: int = 0
     detections: int = 0
     empty_boxes: int = 0  # boxes with nothing left inside the image after clipping
@@ -74,10 +83,11 @@ class SequenceReport:
     metrics: dict | None = None
     metrics_error: str = ""  # why scoring against the ground truth failed, if it did
     results: str = ""
+    online: str = ""  # the online rows, appended frame by frame (tracker_proc.sinks.online)
     results_s: float = 0.0  # computing the results after the last frame (the hybrid's fit)
     # The hybrid tracker's smoothing: the factors on its noise's standard deviations it was
-    # fitted to (process_scale, measurement_scale; tracker_proc.noise_fit), 1 and 1 when not
-    # fitted; None when nothing was smoothed.
+    # fitted to (process_scale, measurement_scale; tracker_proc.trackers.noise_fit), 1 and 1
+    # when not fitted; None when nothing was smoothed.
     smoothing_noise: dict | None = None
 
 
@@ -85,167 +95,283 @@ def _warn(line: str) -> None:
     print(f"[tracker] {line}", file=sys.stderr, flush=True)
 
 
-def make_tracker(config: TrackerConfig | HybridConfig | None, frame_rate: float,
-                 ) -> Tracker | HybridTracker:
-    """The tracker a config is for: the paper's (``TrackerConfig``, the default) or the hybrid
-    one (``HybridConfig``), which needs the sequence's frame rate."""
-    if isinstance(config, HybridConfig):
-        return HybridTracker(config, frame_rate)
-    return Tracker(config)
+def tracker_name(config: TrackerConfig | HybridConfig | None) -> str:
+    """Whose rules a config holds: ``"paper"`` or ``"hybrid"`` (the default)."""
+    return "paper" if isinstance(config, TrackerConfig) else "hybrid"
 
 
-def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
+class Frame(NamedTuple):
+    """One frame as :meth:`SequenceRun.step` decided it.
+
+    ``kept``: the indices of the detections that were described (a box with nothing inside the
+    image is not); ``tracks`` index those (``FrameTracks.online``'s detection column too).
+    """
+
+    tracks: FrameTracks
+    kept: np.ndarray
+    swapped: bool
+
+
+class SequenceRun:
+    """One sequence tracked frame by frame.
+
+    Starting it resets the descriptor to its pretrained weights and starts the sequence on the
+    learner link, if any; each :meth:`step` crops the frame's detections, streams them to the
+    learner, applies the weights due (the tracker re-describes what it keeps), describes them,
+    associates them and hands the frame to the sinks. :meth:`end_learning` closes the sequence
+    on the link. The report (``run.json``) is filled as it goes.
+
+    Parameters
+    ----------
+    name : the sequence's name (the learner's too)
+    describer : the CNN, whose weights the learner's replace between frames
+    config : the tracker's rules (:func:`~tracker_proc.trackers.make_tracker`)
+    frame_rate : the source's frames per second (the hybrid tracker's seconds are frames)
+    link : the learner, or None to track with the pretrained weights
+    sinks : get every frame (:class:`~tracker_proc.sinks.Sink`)
+    skipped : detection rows the source left out, by reason (``run.json``)
+    """
+
+    def __init__(self, name: str, describer: HotSwapDescriber, *,
+                 config: TrackerConfig | HybridConfig | None = None, frame_rate: float = 30.0,
+                 link: LearnerLink | None = None, sinks: Seq[Sink] = (),
+                 skipped: dict[str, int] | None = None) -> None:
+        self.describer, self.link, self.sinks = describer, link, list(sinks)
+        self.patch_size = arch_spec(describer.arch).patch_size
+        self.tracker = make_tracker(config, frame_rate)
+        skipped = skipped or {}
+        self.report = SequenceReport(sequence=name, tracker=tracker_name(config),
+                                     precision=describer.precision,
+                                     invalid_boxes=skipped.get("invalid_boxes", 0),
+                                     rows_beyond_end=skipped.get("rows_beyond_end", 0))
+        self.watch = Stopwatch(waits=("learner_wait",))
+        self._base_version: int | None = None  # the weights of the reset: steps count from them
+        # The identities of a frame's patches are known once it is associated, after it was
+        # sent: they go with the next frame sent (--hybrid-label-tracks).
+        self._labels: tuple[int, list[int]] | None = None
+        if describer.reset():
+            self.report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
+        if link:
+            link.applied(describer.version)  # 0: reset to the pretrained weights
+            self._events0 = len(link.stats.events)
+            link.start_sequence(name, reset=True)
+            s = link.stats
+            self._marks = (s.sent, s.dropped, s.resent, s.bytes_sent, len(s.swap_delays_ms))
+            self._lost_before = not link.online
+        self._start = time.perf_counter()
+
+    @property
+    def steps(self) -> int:
+        """The learner's optimisation steps in the weights in use, since the sequence began."""
+        return 0 if self._base_version is None else self.describer.version - self._base_version
+
+    @property
+    def fps(self) -> float:
+        """Frames tracked per second so far."""
+        return self.report.frames / max(time.perf_counter() - self._start, 1e-9)
+
+    def step(self, frame: int, image: np.ndarray, dets: np.ndarray) -> Frame:
+        """Track frame ``frame`` (1, 2, 3 ...): ``image`` RGB uint8, ``dets`` ``(N, 5)`` rows of
+        1-based ``x, y, w, h`` and a score (a probability, or -1 for none)."""
+        report, watch, link = self.report, self.watch, self.link
+        with watch("crop"):
+            patches, kept = crop_patches(image, dets, self.patch_size)
+        boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
+        if len(kept) < len(dets) and not report.empty_boxes:
+            outside = dets[np.setdiff1d(np.arange(len(dets)), kept)[0], :4]
+            _warn(f"{report.sequence} frame {frame}: box {', '.join(f'{v:g}' for v in outside)} "
+                  f"lies outside the {image.shape[1]}x{image.shape[0]} image: skipped "
+                  "(these are counted in run.json empty_boxes)")
+        scores = dets[kept, 4] if len(kept) else np.zeros(0)
+        report.detections += len(dets)
+        report.empty_boxes += len(dets) - len(kept)
+        swapped = sent = False
+        if link:
+            with watch("wire"):
+                sent = link.send_frame(frame, boxes, patches, self._labels)
+            with watch("learner_wait"):  # deterministic: the ack of frame - lag
+                weights = link.weights_due(frame)
+            if weights is not None:
+                swapped = self._swap(frame, weights)
+        with watch("describe"):
+            descriptors = self.describer.describe(patches)
+        with watch("associate"):
+            tracks = self.tracker.update(frame, boxes, descriptors, patches, scores)
+        if link and tracks.labels is not None:
+            self._labels = (frame, tracks.labels) if sent else None
+        report.frames = frame
+        if self.sinks:
+            with watch("sinks"):  # the online rows, and what flags ask for (drawing, plots)
+                view = FrameView(frame, image, boxes, tracks.ids, tracks.online, tracks.costs,
+                                 self.fps, self.describer.version, self.steps)
+                for sink in self.sinks:
+                    sink.on_frame(view)
+        watch.lap(marked=swapped)
+        return Frame(tracks, kept, swapped)
+
+    def _swap(self, frame: int, weights) -> bool:
+        """Put the learner's ``weights`` in use before ``frame`` and re-describe what the tracker
+        keeps; returns whether they differed from those in use."""
+        if self._base_version is None:
+            self._base_version = weights.version
+        watch = self.watch
+        with watch("swap"):  # the new weights in use: loaded into the spare, exchanged
+            swapped = self.describer.swap(weights.tensors, weights.version, weights.digest)
+        self.link.applied(self.describer.version)
+        if swapped:
+            self.report.swap_ms.append(round(1000 * watch.last, 3))
+            self.report.swaps.append({"frame": frame, "version": weights.version,
+                                      "digest": weights.digest})
+            with watch("redescribe"):
+                self.tracker.redescribe(self.describer.describe)
+            with watch("trim"):  # a swap's temporaries would fragment the heap
+                release_free_memory()
+        return swapped
+
+    def stop_clock(self) -> None:
+        """The tracker's own throughput and stage times, once the last frame is tracked (the
+        learner's summary may take a moment more)."""
+        report = self.report
+        report.seconds = time.perf_counter() - self._start
+        report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
+        timing = self.watch.summary()
+        report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
+
+    def results(self, final: bool = True) -> list[Row]:
+        """The end-of-sequence rows (:meth:`~tracker_proc.trackers.OnlineTracker.results`),
+        their time and smoothing in the report."""
+        began = time.perf_counter()
+        rows = self.tracker.results(final)
+        self.report.results_s = time.perf_counter() - began
+        self.report.smoothing_noise = self.tracker.smoothing_noise
+        self.report.tracks = len({r[1] for r in rows})
+        return rows
+
+    def end_learning(self, wait: float | None = None) -> None:
+        """End the sequence on the learner link: its summary (None if it did not come; async
+        waits at most ``wait`` seconds) and what the link counted, in the report. An interrupt
+        or a link error during the wait propagates, with the report filled all the same."""
+        link, report = self.link, self.report
+        if not link:
+            return
+        done = None
+        try:
+            done = link.end_sequence(report.frames, wait)
+        finally:
+            s = link.stats
+            sent0, dropped0, resent0, bytes0, delays0 = self._marks
+            report.learner = asdict(done) if done else None
+            report.sent, report.dropped = s.sent - sent0, s.dropped - dropped0
+            report.resent = s.resent - resent0
+            report.wire_bytes = s.bytes_sent - bytes0
+            report.swap_delay_ms = [round(d, 3) for d in s.swap_delays_ms[delays0:]]
+            report.learner_events = s.events[self._events0:]
+            lost = [e for e in report.learner_events if e["event"] == "lost"]
+            resumed = [e for e in report.learner_events if e["event"] == "reconnected"]
+            if self._lost_before:
+                report.learner_lost, report.learning_stopped_at = s.lost, 0
+            elif lost:
+                report.learner_lost, report.learning_stopped_at = lost[0]["why"], lost[0]["frame"]
+            if resumed:
+                report.learning_resumed_at = resumed[0]["frame"]
+
+    def close_sinks(self, report: SequenceReport | None) -> None:
+        """Hand the sinks the end of the sequence (None: it failed; a sink's own error then
+        does not hide the run's)."""
+        for sink in self.sinks:
+            if report is None:
+                with contextlib.suppress(Exception):
+                    sink.close(None)
+            else:
+                sink.close(report)
+
+    def keep_partial(self, out_dir: Path, exc: BaseException) -> None:
+        """Keep what a failed or stopped run tracked: the rows in ``<name>.partial.txt`` (at
+        once: no refinement that takes seconds of a stop's grace), the sinks closed."""
+        name = self.report.sequence
+        partial = out_dir / f"{name}.partial.txt"
+        write_results(partial, self.tracker.results(final=False))
+        why = "interrupted" if isinstance(exc, (SystemExit, KeyboardInterrupt)) else "failed"
+        _warn(f"{name}: {why} after frame {self.report.frames}; what was tracked is in {partial}")
+        self.close_sinks(None)
+
+
+def _frames(seq: Source, n_frames: int, progress: bool | None) -> Iterator[int] | tqdm:
+    # disable=None: a bar on a terminal, silence in logs and pipes.
+    return tqdm(itertools.islice(itertools.count(1), n_frames), desc=seq.name, unit="frame",
+                total=n_frames if n_frames < sys.maxsize else None, leave=False,
+                disable=None if progress is None else not progress)
+
+
+def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
                    config: TrackerConfig | HybridConfig | None = None,
                    link: LearnerLink | None = None,
                    max_frames: int | None = None, progress: bool | None = None,
-                   sinks: Seq = (),
+                   sinks: Seq[Sink] = (),
                    ) -> SequenceReport:
     """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
-    when the sequence has ground truth, and ``.run.json``).
+    when the sequence has ground truth, and ``.run.json``), and each frame's online rows to
+    ``out_dir/<name>.online.txt`` as it goes (:mod:`tracker_proc.sinks.online`).
 
     If a frame cannot be read, or the run is interrupted (SIGTERM, Ctrl-C) before the results are
     written, the rows tracked so far go to ``<name>.partial.txt`` before the exception
     propagates, so no finished work is lost. The results are written before the wait for the
     learner's summary; a run stopped during that wait keeps them (and a ``run.json`` without
-    the summary). A source whose ``read_frame`` returns None
-    has ended (a video); a live one (``seq.live``, a camera) also ends on Ctrl-C, with its
-    results written as for any other end.
+    the summary). A source whose ``read_frame`` returns None has ended (a video); a live one
+    (``seq.live``, a camera) also ends on Ctrl-C, with its results written as for any other end.
 
-    ``sinks`` get every tracked frame (``on_frame(FrameView)``, :mod:`tracker_proc.draw`) and,
-    once the files are written, ``close(report)`` (``close(None)`` when the run failed). They
-    only look: nothing they do changes the results.
+    ``sinks`` get every tracked frame (``on_frame(FrameView)``) and, once the files are written,
+    ``close(report)`` (``close(None)`` when the run failed).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    patch_size = arch_spec(describer.arch).patch_size
-    tracker = make_tracker(config, seq.info.frame_rate)
-    report = SequenceReport(sequence=seq.name, precision=describer.precision,
-                            invalid_boxes=getattr(seq, "skipped", {}).get("invalid_boxes", 0),
-                            rows_beyond_end=getattr(seq, "skipped", {}).get("rows_beyond_end",
-                                                                            0))
-    if describer.reset():
-        report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
-    if link:
-        link.applied(describer.version)  # 0: reset to the pretrained weights
-        events0 = len(link.stats.events)
-        link.start_sequence(seq.name, reset=True)
-        sent0, dropped0, resent0 = link.stats.sent, link.stats.dropped, link.stats.resent
-        bytes0, delays0 = link.stats.bytes_sent, len(link.stats.swap_delays_ms)
-        lost_before = not link.online
+    online = OnlineRows(out_dir / f"{seq.name}.online.txt")
+    run = SequenceRun(seq.name, describer, config=config, frame_rate=seq.info.frame_rate,
+                      link=link, sinks=[online, *sinks], skipped=seq.skipped)
+    report, watch = run.report, run.watch
+    report.online = str(online.path)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
-    watch = Stopwatch(waits=("learner_wait",))
     # A built-in detector (video, camera) is a stage of its own; a det.txt lookup is not timed.
-    detect = (lambda: watch("detect")) if getattr(seq, "detects", False) \
-        else contextlib.nullcontext
-    base_version = None  # the weights of the sequence's reset: steps are counted from them
-    # The identities of a frame's patches are known once it is associated, after it was sent:
-    # they go with the next frame sent (--hybrid-label-tracks).
-    label_tracks = getattr(config, "label_tracks", False)
-    labels = None
-    start = time.perf_counter()
+    detect = (lambda: watch("detect")) if seq.detects else contextlib.nullcontext
     try:
-        # disable=None: a bar on a terminal, silence in logs and pipes.
-        bar = tqdm(itertools.islice(itertools.count(1), n_frames), desc=seq.name, unit="frame",
-                   total=n_frames if n_frames < sys.maxsize else None, leave=False,
-                   disable=None if progress is None else not progress)
+        bar = _frames(seq, n_frames, progress)
         for frame in bar:
             with watch("decode"):
                 image = seq.read_frame(frame)
             if image is None:  # the stream ended (a video's frame count is an estimate)
-                if not getattr(seq, "live", False) and frame <= seq.num_frames < sys.maxsize:
+                if not seq.live and frame <= seq.num_frames < sys.maxsize:
                     report.frames_expected = seq.num_frames  # a truncated file, most likely
-                    _warn(f"{getattr(seq, 'where', seq.name)}: the stream ended after frame "
-                          f"{frame - 1}, before the {seq.num_frames} frames the file states "
-                          "(truncated?); what was decoded is tracked (run.json "
-                          "frames_expected)")
+                    _warn(f"{seq.where}: the stream ended after frame {frame - 1}, before the "
+                          f"{seq.num_frames} frames the file states (truncated?); what was "
+                          "decoded is tracked (run.json frames_expected)")
                 break
             with detect():
                 dets = seq.frame_detections(frame)
-            with watch("crop"):
-                patches, kept = crop_patches(image, dets, patch_size)
-            boxes = dets[kept, :4] if len(kept) else np.zeros((0, 4))
-            if len(kept) < len(dets) and not report.empty_boxes:
-                outside = dets[np.setdiff1d(np.arange(len(dets)), kept)[0], :4]
-                _warn(f"{seq.name} frame {frame}: box {', '.join(f'{v:g}' for v in outside)} "
-                      f"lies outside the {image.shape[1]}x{image.shape[0]} image: skipped "
-                      "(these are counted in run.json empty_boxes)")
-            scores = dets[kept, 4] if len(kept) else np.zeros(0)
-            report.detections += len(dets)
-            report.empty_boxes += len(dets) - len(kept)
-            swapped = False
-            if link:
-                with watch("wire"):
-                    sent = link.send_frame(frame, boxes, patches, labels)
-                with watch("learner_wait"):  # deterministic: the ack of frame - lag
-                    weights = link.weights_due(frame)
-                if weights is not None:
-                    if base_version is None:
-                        base_version = weights.version
-                    with watch("swap"):  # the new weights in use: loaded into the spare, exchanged
-                        swapped = describer.swap(weights.tensors, weights.version,
-                                                 weights.digest)
-                    link.applied(describer.version)
-                    if swapped:
-                        report.swap_ms.append(round(1000 * watch.last, 3))
-                        report.swaps.append({"frame": frame, "version": weights.version,
-                                             "digest": weights.digest})
-                        with watch("redescribe"):
-                            tracker.redescribe(describer.describe)
-                        with watch("trim"):  # a swap's temporaries would fragment the heap
-                            release_free_memory()
-            with watch("describe"):
-                descriptors = describer.describe(patches)
-            with watch("associate"):
-                ids = tracker.update(frame, boxes, descriptors, patches, scores)
-            if link and label_tracks:
-                labels = (frame, tracker.last_labels) if sent else None
-            report.frames = frame
-            steps = 0 if base_version is None else describer.version - base_version
-            fps = frame / max(time.perf_counter() - start, 1e-9)
-            if sinks:
-                with watch("draw"):
-                    view = FrameView(frame, image, boxes, ids,
-                                     np.asarray(getattr(tracker, "last_costs", ())), fps,
-                                     describer.version, steps)
-                    for sink in sinks:
-                        sink.on_frame(view)
+            run.step(frame, image, dets)
             if not bar.disable:
-                bar.set_postfix(fps=f"{fps:.1f}", steps=steps, refresh=False)
-            watch.lap(marked=swapped)
+                bar.set_postfix(fps=f"{run.fps:.1f}", steps=run.steps, refresh=False)
     except KeyboardInterrupt as exc:
-        if not getattr(seq, "live", False):
-            _failed(out_dir, seq, tracker, sinks, report.frames, exc)
+        if not seq.live:
+            run.keep_partial(out_dir, exc)
             raise
         _warn(f"{seq.name}: stopped after frame {report.frames}")
     except BaseException as exc:  # an unreadable frame, SIGTERM: keep what was tracked
-        _failed(out_dir, seq, tracker, sinks, report.frames, exc)
+        run.keep_partial(out_dir, exc)
         raise
-    # The tracker's own throughput: the learner's summary may take a moment more.
-    report.seconds = time.perf_counter() - start
-    report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
-    timing = watch.summary()
-    report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
+    run.stop_clock()
     # The results before the wait for the learner's summary (up to --learner-timeout): a second
     # Ctrl-C, a SIGTERM or a kill during that wait must not cost what was tracked.
-    began = time.perf_counter()
     try:
-        rows = tracker.results()
+        rows = run.results()
     except BaseException as exc:  # stopped during the hybrid's noise fit: the rows without it
-        _failed(out_dir, seq, tracker, sinks, report.frames, exc)
+        run.keep_partial(out_dir, exc)
         raise
-    report.results_s = time.perf_counter() - began
-    fitted = getattr(tracker, "report_motion", None)
-    if fitted is not None:
-        report.smoothing_noise = {"process_scale": fitted.process_scale,
-                                  "measurement_scale": fitted.measurement_scale}
-    report.tracks = len({r[1] for r in rows})
     result_path = out_dir / f"{seq.name}.txt"
     write_results(result_path, rows)
     report.results = str(result_path)
     if seq.gt_path is not None:
         # Parsed when the sequence was loaded (a malformed line stopped it before tracking).
-        gt = getattr(seq, "gt", None)
         try:
-            gt = read_mot_file(seq.gt_path) if gt is None else gt
+            gt = read_mot_file(seq.gt_path) if seq.gt is None else seq.gt
             # A run cut short by --max-frames is scored on the frames it saw.
             report.metrics = evaluate(gt[gt[:, 0] <= report.frames], read_mot_file(result_path))
         except Exception as exc:  # scoring must not cost run.json or the plots
@@ -257,48 +383,15 @@ def track_sequence(seq: Sequence, describer: HotSwapDescriber, out_dir: Path, *,
                 json.dumps(report.metrics, indent=2) + "\n")
     interrupted: BaseException | None = None
     try:
-        done = link.end_sequence(report.frames) if link else None
+        run.end_learning()
     except BaseException as exc:  # interrupted, or no summary in time: run.json goes without
-        done, interrupted = None, exc
-    if link:
-        report.learner = asdict(done) if done else None
-        report.sent, report.dropped = link.stats.sent - sent0, link.stats.dropped - dropped0
-        report.resent = link.stats.resent - resent0
-        report.wire_bytes = link.stats.bytes_sent - bytes0
-        report.swap_delay_ms = [round(d, 3) for d in link.stats.swap_delays_ms[delays0:]]
-        report.learner_events = link.stats.events[events0:]
-        lost = [e for e in report.learner_events if e["event"] == "lost"]
-        resumed = [e for e in report.learner_events if e["event"] == "reconnected"]
-        if lost_before:
-            report.learner_lost, report.learning_stopped_at = link.stats.lost, 0
-        elif lost:
-            report.learner_lost, report.learning_stopped_at = lost[0]["why"], lost[0]["frame"]
-        if resumed:
-            report.learning_resumed_at = resumed[0]["frame"]
+        interrupted = exc
     (out_dir / f"{seq.name}.run.json").write_text(json.dumps(asdict(report), indent=2) + "\n")
     if interrupted is not None:
         _warn(f"{seq.name}: stopped while waiting for the learner's summary; the results of "
               f"its {report.frames} frames are in {result_path} (run.json has no learner "
               "summary)")
-        for sink in sinks:
-            with contextlib.suppress(Exception):  # the run's own error is the one to report
-                sink.close(None)
+        run.close_sinks(None)
         raise interrupted
-    for sink in sinks:
-        sink.close(report)
+    run.close_sinks(report)
     return report
-
-
-def _failed(out_dir: Path, seq, tracker: Tracker | HybridTracker, sinks: Seq, frames: int,
-            exc: BaseException) -> None:
-    """Keep what a failed run tracked: the rows in ``<name>.partial.txt``, the sinks closed.
-    The hybrid tracker's rows are smoothed without fitting its noise, which could take seconds
-    of a stop's grace."""
-    partial = out_dir / f"{seq.name}.partial.txt"
-    rows = tracker.results(fit=False) if isinstance(tracker, HybridTracker) else tracker.results()
-    write_results(partial, rows)
-    why = "interrupted" if isinstance(exc, (SystemExit, KeyboardInterrupt)) else "failed"
-    _warn(f"{seq.name}: {why} after frame {frames}; what was tracked is in {partial}")
-    for sink in sinks:
-        with contextlib.suppress(Exception):  # the run's own error is the one to report
-            sink.close(None)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tracker_proc.metrics import evaluate
-from tracker_proc.motio import read_mot_file
+from tracker_proc.motformat import read_mot_file
 
 WINDOWS = 10  # metrics.png: the sequence cut into tenths
 COST_SHARE = 0.2  # learning.png: costs of the first and the last fifth of the frames

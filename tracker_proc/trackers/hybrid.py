@@ -16,7 +16,12 @@ Per frame, after every track's Kalman prediction:
 
 Detection scores outside ``[0, 1]`` (such as MOTChallenge's ``-1``) count as unknown and
 confident, so detectors without scores need no flag; a detections file with any other score
-outside ``[0, 1]`` has all its scores read as unknown (:func:`tracker_proc.motio.load_detections`).
+outside ``[0, 1]`` has all its scores read as unknown
+(:func:`tracker_proc.motformat.load_detections`).
+
+A track takes its id when it is confirmed (:mod:`tracker_proc.trackers`); the online rows are
+the confirmed tracks matched in the frame, with the Kalman filter's box after the match
+(``filtered_boxes``; else the detection's).
 """
 
 from __future__ import annotations
@@ -30,10 +35,11 @@ import numpy as np
 
 from shared.config import HybridConfig
 from shared.distance import cosine_distance_np
-from tracker_proc.appearance import AdaptiveGate, AppearanceMemory
-from tracker_proc.association import min_cost_matching
 from tracker_proc.boxes import box_iou
-from tracker_proc.kalman import (
+from tracker_proc.trackers import FrameTracks, Row, frame_tracks
+from tracker_proc.trackers.appearance import AdaptiveGate, AppearanceMemory
+from tracker_proc.trackers.association import min_cost_matching
+from tracker_proc.trackers.kalman import (
     CHI2_95_4DOF,
     ConstantVelocity,
     cxcywh_to_xywh,
@@ -41,7 +47,7 @@ from tracker_proc.kalman import (
     track_rows,
     xywh_to_cxcywh,
 )
-from tracker_proc.noise_fit import fit_noise
+from tracker_proc.trackers.noise_fit import fit_noise
 
 TENTATIVE, CONFIRMED = "tentative", "confirmed"
 _INFEASIBLE = 1e6
@@ -63,6 +69,7 @@ class HybridTrack:
     Attributes
     ----------
     track_id : int
+        Its id once confirmed, unique within a sequence; 0 before.
     mean, cov : (8,), (8, 8)
         Kalman state on ``cx, cy, w, h`` and their velocities.
     memory : AppearanceMemory
@@ -79,10 +86,10 @@ class HybridTrack:
         results are computed from when the sequence ends).
     """
 
-    track_id: int
     mean: np.ndarray
     cov: np.ndarray
     memory: AppearanceMemory
+    track_id: int = 0
     state: str = TENTATIVE
     confirmed_at: int = 0
     hits: int = 0
@@ -123,7 +130,8 @@ def combined_cost(appearance: np.ndarray, iou: np.ndarray, gate: float, weight: 
 
 
 class HybridTracker:
-    """Appearance plus motion association; same interface as :class:`tracker_proc.tracker.Tracker`.
+    """Appearance plus motion association (module doc); an
+    :class:`~tracker_proc.trackers.OnlineTracker`.
 
     Parameters
     ----------
@@ -140,10 +148,6 @@ class HybridTracker:
         self.max_lost = max(1, round(c.max_lost_s * frame_rate))
         self.live: list[HybridTrack] = []
         self.ended: list[HybridTrack] = []
-        self.last_costs = np.zeros(0)  # appearance cost of each match of the last update
-        # Per detection of the last update: the id of the confirmed track it was matched to,
-        # when it entered the track's memory (not weak), else 0 (what the learner may label).
-        self.last_labels: list[int] = []
         # The model the last results() smoothed with (None: not smoothed).
         self.report_motion: ConstantVelocity | None = None
         self._next_id = 1
@@ -152,11 +156,13 @@ class HybridTracker:
     # -- one frame ---------------------------------------------------------------------------
 
     def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
-               patches: np.ndarray, scores: np.ndarray | None = None) -> list[int]:
-        """Associate one frame; returns the track id given to each detection (0: none).
+               patches: np.ndarray, scores: np.ndarray | None = None) -> FrameTracks:
+        """Associate one frame.
 
         ``descriptors`` are unit rows, as :mod:`shared.models` returns them. Frames are numbered
-        one after the other: :meth:`results` runs the motion model one step per number."""
+        one after the other: :meth:`results` runs the motion model one step per number. The
+        labels (``label_tracks``) are the ids of the confirmed tracks a detection entered the
+        memory of (not a weak one), else 0."""
         c = self.config
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         n = len(boxes)
@@ -178,7 +184,7 @@ class HybridTracker:
         # 3. Tentative tracks, confident detections left.
         m3, _, left = self._match(pairs, tentative, left, appearance=True)
         matches = m1 + m2 + m3
-        self.last_costs = np.array([pairs.app[t, d] for t, d in matches], dtype=np.float64)
+        costs = [pairs.app[t, d] for t, d in matches]
 
         if c.adaptive_gate:
             # Matches that motion vouches for are true pairs whatever their appearance: their
@@ -186,18 +192,8 @@ class HybridTracker:
             self.gate.observe([pairs.app[t, d] for t, d in matches
                                if self.live[t].hits >= c.min_hits
                                and pairs.iou[t, d] >= c.vouch_iou])
-        ids = [0] * n
-        labels = [0] * n
         self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
-        for t, d in matches:
-            # Weak detections place the box but do not enter the appearance memory.
-            track = self.live[t]
-            self._hit(track, frame, boxes[d], descriptors[d], patches[d],
-                      remember=d not in weak_set)
-            ids[d] = track.track_id
-            if track.state == CONFIRMED and d not in weak_set:
-                labels[d] = track.track_id
-        self.last_labels = labels
+        joined = [(self.live[t], d) for t, d in matches]
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
@@ -211,12 +207,22 @@ class HybridTracker:
             if 0 <= scores[d] <= 1 and scores[d] < c.new_track_score:
                 continue
             track = self._start(boxes[d])
-            self._hit(track, frame, boxes[d], descriptors[d], patches[d], remember=True)
             survivors.append(track)
+            joined.append((track, d))
+        ids, labels, online = [0] * n, [0] * n, []
+        for track, d in joined:
+            # Weak detections place the box but do not enter the appearance memory.
+            self._hit(track, frame, boxes[d], descriptors[d], patches[d],
+                      remember=d not in weak_set)
+            if track.state != CONFIRMED:
+                continue
             ids[d] = track.track_id
+            labels[d] = 0 if d in weak_set else track.track_id
+            online.append((cxcywh_to_xywh(track.mean[:4])[0] if c.filtered_boxes
+                           else boxes[d], track.track_id, d))
         self.live = survivors
         self._done = frame
-        return ids
+        return frame_tracks(n, online, ids, costs, labels if c.label_tracks else None)
 
     def _end(self, track: HybridTrack) -> None:
         """Keep a confirmed track for the results only, without its patches (the tracker's
@@ -272,10 +278,7 @@ class HybridTracker:
 
     def _start(self, box: np.ndarray) -> HybridTrack:
         mean, cov = self.motion.initiate(xywh_to_cxcywh(box))
-        track = HybridTrack(self._next_id, mean[0], cov[0],
-                            AppearanceMemory(self.config.memory))
-        self._next_id += 1
-        return track
+        return HybridTrack(mean[0], cov[0], AppearanceMemory(self.config.memory))
 
     def _correct(self, tracks: list[HybridTrack], boxes: np.ndarray) -> None:
         """The motion state of every matched track corrected by its box, in one call."""
@@ -289,7 +292,8 @@ class HybridTracker:
     def _hit(self, track: HybridTrack, frame: int, box: np.ndarray, descriptor: np.ndarray,
              patch: np.ndarray, *, remember: bool) -> None:
         """Count a match (its motion state corrected by :meth:`_correct`, a new track's set by
-        :meth:`_start`): the patch remembered, the frame and box recorded."""
+        :meth:`_start`): the patch remembered, the frame and box recorded, and a track confirmed
+        by it given the next id."""
         if remember or not len(track.memory):
             track.memory.add(patch, descriptor)
         track.hits += 1
@@ -298,6 +302,7 @@ class HybridTracker:
         track.boxes.append(np.asarray(box[:4], dtype=np.float64))
         if track.state == TENTATIVE and track.hits >= self.config.min_hits:
             track.state, track.confirmed_at = CONFIRMED, frame
+            track.track_id, self._next_id = self._next_id, self._next_id + 1
 
     # -- weights, results --------------------------------------------------------------------
 
@@ -314,24 +319,33 @@ class HybridTracker:
             start += size
 
     def tracks(self) -> list[HybridTrack]:
-        """Every track so far, ended and live, in id order (each once, even when an update was
-        stopped after ending a track and before the live list was replaced)."""
-        return sorted({t.track_id: t for t in self.ended + self.live}.values(),
+        """Every confirmed track so far, ended and live, in id order (each once, even when an
+        update was stopped after ending a track and before the live list was replaced)."""
+        return sorted({t.track_id: t for t in self.ended + self.live if t.track_id}.values(),
                       key=lambda t: t.track_id)
 
-    def results(self, fit: bool = True) -> list[tuple[int, int, float, float, float, float]]:
+    @property
+    def smoothing_noise(self) -> dict | None:
+        """The factors on the noise's standard deviations the last :meth:`results` smoothed
+        with (1 and 1: the association's noise), or None when they were not smoothed."""
+        m = self.report_motion
+        return None if m is None else {"process_scale": m.process_scale,
+                                       "measurement_scale": m.measurement_scale}
+
+    def results(self, final: bool = True) -> list[Row]:
         """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed.
 
         With ``smooth`` and ``fit_noise``, the smoother's noise is first fitted to these tracks'
-        detections (:func:`tracker_proc.noise_fit.fit_noise`), once for the whole sequence;
-        ``fit=False`` skips the fit (seconds on a long run), for results wanted at once."""
+        detections (:func:`tracker_proc.trackers.noise_fit.fit_noise`), once for the whole
+        sequence; ``final=False`` skips the fit (seconds on a long run), for results wanted at
+        once."""
         c = self.config
         reported = [(t.track_id, *self._matches(t)) for t in self.tracks()
-                    if t.state == CONFIRMED and t.confirmed_at <= self._done]
+                    if t.confirmed_at <= self._done]
         reported = [r for r in reported if r[1]]
         measured = [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported]
         model = self.motion
-        if fit and c.smooth and c.fit_noise and reported:
+        if final and c.smooth and c.fit_noise and reported:
             model = fit_noise(model, measured)
         self.report_motion = model if c.smooth else None
         rows = []
@@ -350,7 +364,7 @@ class HybridTracker:
                      measured: np.ndarray) -> tuple[list[int], np.ndarray]:
         """The frames and boxes a track reports: its matches, and with ``interpolate`` the
         frames it coasted through between two matches. ``boxes`` are the matches' ``x, y, w,
-        h``, ``measured`` the same as :func:`tracker_proc.kalman.track_rows`."""
+        h``, ``measured`` the same as :func:`tracker_proc.trackers.kalman.track_rows`."""
         c = self.config
         if not (c.smooth or c.filtered_boxes):
             return interpolate_gaps(frames, boxes, self.max_lost) if c.interpolate else (

@@ -15,7 +15,7 @@ import dataclasses
 import numpy as np
 from scipy.optimize import minimize
 
-from tracker_proc.kalman import ConstantVelocity
+from tracker_proc.trackers.kalman import ConstantVelocity
 
 #: Tracks filtered side by side in one pass (sorted by length, so little of a pass is padding).
 _CHUNK = 64
@@ -30,7 +30,7 @@ def negative_log_likelihood(model: ConstantVelocity, tracks: list[np.ndarray]) -
     Parameters
     ----------
     tracks : list of (T_i, 4) arrays
-        Each track's :func:`tracker_proc.kalman.track_rows`: a row per frame from its first
+        Each track's :func:`tracker_proc.trackers.kalman.track_rows`: a row per frame from its first
         match to its last, ``cx, cy, w, h``, NaN in the frames it coasted through.
     """
     total, count = 0.0, 0

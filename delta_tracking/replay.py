@@ -1,4 +1,4 @@
-"""Deterministic replay of a recording (see :mod:`tracker_proc.recording`).
+"""Deterministic replay of a recording (see :mod:`tracker_proc.sinks.recording`).
 
 ``learner`` side: a fresh learner process is driven with the recorded tracker-to-learner
 messages, one at a time, and every message it answers with must be byte-identical to the
@@ -11,7 +11,8 @@ recording of a deterministic-mode run (in async mode the tracker's behaviour dep
 
 Exit status 0 only on an exact match; otherwise a report of the first divergence::
 
-    python -m tools.replay RUN.rec [--side learner|tracker|both] [--seq DIR ...]
+    delta-track --replay RUN.rec [--seq DIR ...]
+    python -m delta_tracking.replay RUN.rec [--side learner|tracker|both] [--seq DIR ...]
 
 The replay starts the processes as subprocesses and imports neither of their packages.
 """
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
 import subprocess
 import sys
 import tempfile
@@ -29,8 +29,9 @@ from pathlib import Path
 import msgpack
 import zmq
 
+from delta_tracking.learner import child_env
 from shared.protocol import part_bytes
-from tracker_proc.recording import (
+from tracker_proc.sinks.recording import (
     Record,
     RecordingError,
     fingerprint,
@@ -38,7 +39,6 @@ from tracker_proc.recording import (
     read_recording,
 )
 
-ROOT = Path(__file__).resolve().parent.parent
 # Replies that close the answer to one request; weights pushed before an ack do not.
 _CLOSES = {"hello": {"welcome"}, "seq_start": {"ack"}, "frame": {"ack"}, "seq_end": {"seq_done"},
            "get_weights": {"weights"}, "describe": {"descriptors"}, "bye": set()}
@@ -122,11 +122,6 @@ def _replace(argv: list[str], flag: str, values: list[str] | None) -> list[str]:
     return out + ([flag, *values] if values is not None else [])
 
 
-def _env() -> dict:
-    return dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
-
-
 def _load(path: str) -> tuple[dict, list[Record], list[Record], list[Record]]:
     header, records = read_recording(path)
     recs = list(records)
@@ -145,7 +140,7 @@ def replay_learner(path: str, timeout: float = 600.0, log=print) -> int:
     with tempfile.TemporaryDirectory(prefix="delta-replay-") as tmp:
         endpoint = f"ipc://{tmp}/learner.sock"
         proc = subprocess.Popen([sys.executable, "-m", "learner_proc",
-                                 *_replace(argv, "--endpoint", [endpoint])], env=_env())
+                                 *_replace(argv, "--endpoint", [endpoint])], env=child_env())
         sock = ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
         sock.connect(endpoint)
@@ -199,7 +194,7 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
         sock = ctx.socket(zmq.ROUTER)
         sock.setsockopt(zmq.LINGER, 0)
         sock.bind(endpoint)
-        proc = subprocess.Popen([sys.executable, "-m", "tracker_proc", *cmd], env=_env())
+        proc = subprocess.Popen([sys.executable, "-m", "tracker_proc", *cmd], env=child_env())
         checked = 0
         try:
             for want, group in zip(requests, groups, strict=True):
@@ -254,7 +249,7 @@ def platform_note(header: dict) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.replay",
+    p = argparse.ArgumentParser(prog="python -m delta_tracking.replay",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("recording")
     p.add_argument("--side", default="both", choices=["learner", "tracker", "both"])

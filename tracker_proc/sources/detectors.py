@@ -2,8 +2,8 @@
 
 Every detector is called on each frame in order, with the RGB uint8 image, and returns an
 ``(N, 5)`` float64 array of ``x, y, w, h, score`` with 1-based boxes, as
-:meth:`tracker_proc.motio.Sequence.frame_detections` does. A score is a probability or -1
-(none), as a ``det.txt`` is read (:func:`tracker_proc.motio.load_detections`): the hybrid
+:meth:`tracker_proc.sources.folder.Sequence.frame_detections` does. A score is a probability or -1
+(none), as a ``det.txt`` is read (:func:`tracker_proc.motformat.load_detections`): the hybrid
 tracker's thresholds are probabilities.
 
 ``motion``

@@ -1,4 +1,5 @@
-"""``launch.py``'s learner process: started beside the tracker and restarted when it dies.
+"""A learner process started beside its trackers and restarted when it dies (``launch.py``,
+:class:`delta_tracking.Learner`).
 
 A learner that exits with a failure while the tracker still runs is started again on the same
 endpoint, at most ``restarts`` times, the ``i``-th restart (from 0) after ``backoff * 2**i``
@@ -22,6 +23,13 @@ NO_RESTART = (0, 2)
 def backoff_delay(restart: int, base: float) -> float:
     """Seconds to wait before restart number ``restart`` (0, 1, 2, ...): ``base * 2**restart``."""
     return base * 2.0 ** restart
+
+
+def reconnect_wait(restarts: int, backoff: float) -> float:
+    """How long a deterministic tracker waits for a restarted learner: the longest back-off
+    plus a minute for the learner to start (import torch, load and check weights and its
+    checkpoint: ~5 s on an idle machine, several times that on a loaded one)."""
+    return backoff_delay(max(restarts - 1, 0), backoff) + 60.0
 
 
 def _log(line: str) -> None:
@@ -87,13 +95,14 @@ class LearnerSupervisor:
         self.log(f"the learner exited with status {code}; restarting it in {delay:g} s")
         self._due = time.monotonic() + delay
 
-    def stop(self, graceful: bool) -> None:
-        """After the tracker: the learner exits by itself after the tracker's bye; a stopped,
-        stuck or unconnected one gets SIGTERM (it writes a checkpoint), then SIGKILL."""
+    def stop(self, graceful: bool, grace: float | None = None) -> None:
+        """After the tracker: the learner exits by itself after the tracker's bye (within
+        ``grace`` seconds: default 30 when ``graceful``, else 3); a stopped, stuck or
+        unconnected one gets SIGTERM (it writes a checkpoint), then SIGKILL."""
         self._due = None
         proc = self.proc
         try:
-            proc.wait(timeout=30 if graceful else 3)
+            proc.wait(timeout=grace if grace is not None else 30 if graceful else 3)
             return
         except subprocess.TimeoutExpired:
             pass

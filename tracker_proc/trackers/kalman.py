@@ -54,8 +54,8 @@ class ConstantVelocity:
         measurement noise does not change.
     process_scale, measurement_scale : float
         Further factors on the process and the measurement noise's standard deviations, 1 for
-        association; :func:`tracker_proc.noise_fit.fit_noise` fits them to a sequence's tracks
-        for smoothing. The initial covariance does not change with them.
+        association; :func:`tracker_proc.trackers.noise_fit.fit_noise` fits them to a
+        sequence's tracks for smoothing. The initial covariance does not change with them.
 
     The defaults are DeepSORT's and BoT-SORT's (1/20 and 1/160, at 30 frames/s).
     """
@@ -146,7 +146,7 @@ class ConstantVelocity:
 
 def track_rows(frames: list[int], boxes: np.ndarray) -> np.ndarray:
     """One track's measurements as :func:`filter_track` and
-    :func:`tracker_proc.noise_fit.fit_noise` take them: a ``(T, 4)`` row per frame from the
+    :func:`tracker_proc.trackers.noise_fit.fit_noise` take them: a ``(T, 4)`` row per frame from the
     first of ``frames`` (increasing) to the last, its ``cx, cy, w, h`` box where it has one of
     ``boxes``, NaN in the frames between."""
     rows = np.full((frames[-1] - frames[0] + 1, 4), np.nan)

@@ -1,9 +1,9 @@
 """Annotated output: each frame's tracks drawn on the frame, to an MP4 and/or PNG files.
 
-What is drawn is what the tracker associated in that frame, live: every detection with the id of
-the track it joined or started. The results file later drops tracks shorter than
-``TrackerConfig.min_length`` (12) frames; such a track is drawn thin and without its id until its
-12th frame, so a box drawn bold is one that stays in the results.
+What is drawn is what the tracker decided in that frame, live: its online rows (the confirmed
+tracks matched in it, with their ids, boxes and a trail of their feet; the rows of
+``SEQ.online.txt``) bold, and every other detection thin, without an id (a track not confirmed
+yet, or a detection no track took). Every bold box is a track of the results, with the same id.
 """
 
 from __future__ import annotations
@@ -11,43 +11,16 @@ from __future__ import annotations
 import colorsys
 import contextlib
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from shared.config import HybridConfig, TrackerConfig
+from tracker_proc.sinks import FrameView
 
 TRAIL = 16  # frames of trail behind each track: a second at 15 fps, short enough to stay legible
 _GOLDEN = 0.618033988749895
 FOURCC = "mp4v"  # MPEG-4 Part 2: in every OpenCV build's own encoder, no system codec needed
-
-
-@dataclass
-class FrameView:
-    """One tracked frame, as the tracker loop hands it to its sinks.
-
-    Attributes
-    ----------
-    frame : 1-based frame number
-    image : (H, W, 3) uint8 RGB
-    boxes : (M, 4) 1-based ``x, y, w, h`` of the frame's detections that were described
-    ids : (M,) track id each of them was given
-    costs : (K,) cosine costs of the frame's matches (track to detection), as gated
-    fps : the tracker's frames per second so far
-    version : learner model version in use (0: pretrained)
-    steps : learner optimisation steps in the weights in use, since the sequence began
-    """
-
-    frame: int
-    image: np.ndarray
-    boxes: np.ndarray
-    ids: list[int]
-    costs: np.ndarray
-    fps: float
-    version: int
-    steps: int
 
 
 def id_colour(track_id: int) -> tuple[int, int, int]:
@@ -80,6 +53,12 @@ def open_video_writer(path: str | Path, fps: float, size: tuple[int, int],
     return writer
 
 
+def _corners(box: np.ndarray) -> tuple[int, int, int, int]:
+    """0-based pixel corners ``x0, y0, x1, y1`` of a 1-based ``x, y, w, h`` box."""
+    x, y, w, h = (float(v) for v in box[:4])
+    return round(x - 1), round(y - 1), round(x - 1 + w), round(y - 1 + h)
+
+
 def check_video_writer(path: str | Path, fps: float) -> None:
     """Raise :class:`OutputError` now, before tracking, if no video can be written at ``path``
     (its folder cannot be made or written, or OpenCV knows no container for its suffix): a
@@ -95,20 +74,17 @@ def check_video_writer(path: str | Path, fps: float) -> None:
 
 class Annotator:
     """Draws every frame's tracks and writes them to ``video`` (MP4) and/or ``frames_dir``
-    (``000001.png`` ...). A sink of :func:`tracker_proc.run.track_sequence`.
+    (``000001.png`` ...); a :class:`~tracker_proc.sinks.Sink`.
 
     Parameters
     ----------
     video : path of the MP4 to write, or None
     frames_dir : folder for PNGs, or None
     fps : the video's frame rate (the source's)
-    config : the tracker's rules: tracks not reported yet are drawn thin (the paper's: shorter
-        than ``min_length``; the hybrid one's: not confirmed, ``min_hits``), a trail ends with
-        its track (``max_misses``; the hybrid one's: ``max_lost_s``)
     """
 
     def __init__(self, video: str | Path | None = None, frames_dir: str | Path | None = None,
-                 fps: float = 30.0, config: TrackerConfig | HybridConfig | None = None) -> None:
+                 fps: float = 30.0) -> None:
         self.video = Path(video) if video else None
         self.frames_dir = Path(frames_dir) if frames_dir else None
         if self.video:  # fail before tracking, not at frame 1
@@ -119,36 +95,26 @@ class Annotator:
             except OSError as exc:
                 raise OutputError(f"{self.frames_dir}: cannot create it: {exc}") from None
         self.fps = fps
-        if isinstance(config, HybridConfig):
-            self.min_length = config.min_hits
-            self.max_misses = max(1, round(config.max_lost_s * fps))
-        else:
-            config = config or TrackerConfig()
-            self.min_length, self.max_misses = config.min_length, config.max_misses
         self._writer: cv2.VideoWriter | None = None
         self._trails: dict[int, deque] = {}
-        self._lengths: dict[int, int] = {}
         self._last_seen: dict[int, int] = {}
         self.written = 0
 
     def draw(self, view: FrameView) -> np.ndarray:
         """The annotated frame, BGR."""
         img = cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR)
-        for box, tid in zip(view.boxes, view.ids, strict=True):
-            tid = int(tid)
-            if tid == 0:  # a detection no track took (the hybrid tracker's weak ones)
-                continue
-            self._lengths[tid] = self._lengths.get(tid, 0) + 1
-            x, y, w, h = (float(v) for v in box[:4])
-            x0, y0 = round(x - 1), round(y - 1)
-            x1, y1 = round(x - 1 + w), round(y - 1 + h)
+        reported = {int(r[5]) for r in view.online}
+        for d, box in enumerate(view.boxes):
+            if d not in reported:
+                x0, y0, x1, y1 = _corners(box)
+                cv2.rectangle(img, (x0, y0), (x1, y1), (160, 160, 160), 1)
+        for row in view.online:
+            tid = int(row[4])
+            x0, y0, x1, y1 = _corners(row)
             trail = self._trails.setdefault(tid, deque(maxlen=TRAIL))
-            trail.append((round(x - 1 + w / 2), y1))  # feet: where a person walks
+            trail.append(((x0 + x1) // 2, y1))  # feet: where a person walks
             self._last_seen[tid] = view.frame
             colour = id_colour(tid)
-            if self._lengths[tid] < self.min_length:
-                cv2.rectangle(img, (x0, y0), (x1, y1), colour, 1)
-                continue
             if len(trail) > 1:
                 cv2.polylines(img, [np.asarray(trail, np.int32)], False, colour, 2, cv2.LINE_AA)
             cv2.rectangle(img, (x0, y0), (x1, y1), colour, 2)
@@ -157,8 +123,8 @@ class Annotator:
             cv2.rectangle(img, (x0, y0 - th - 4), (x0 + tw + 4, y0), colour, -1)
             cv2.putText(img, label, (x0 + 2, y0 - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                         (0, 0, 0), 1, cv2.LINE_AA)
-        for tid in [t for t, f in self._last_seen.items() if view.frame - f > self.max_misses]:
-            del self._trails[tid], self._last_seen[tid], self._lengths[tid]  # track ended
+        for tid in [t for t, f in self._last_seen.items() if view.frame - f > TRAIL]:
+            del self._trails[tid], self._last_seen[tid]  # gone for a trail's length
         status = (f"frame {view.frame}  {view.fps:.1f} fps  model v{view.version}  "
                   f"{view.steps} learner steps")
         (tw, th), _ = cv2.getTextSize(status, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)

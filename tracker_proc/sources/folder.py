@@ -1,8 +1,8 @@
 """MOTChallenge sequence folders: ``img1/``, ``det/det.txt``, optional ``gt/gt.txt`` and
-``seqinfo.ini``.
+``seqinfo.ini``, as a source of frames and detections.
 
 Boxes are kept as the files give them: 1-based ``x, y`` of the top-left corner plus ``w, h``.
-Every parse error names the file and line at fault.
+Every fault names the file and line (or image and frame) at fault.
 """
 
 from __future__ import annotations
@@ -10,113 +10,22 @@ from __future__ import annotations
 import configparser
 import math
 import os
-import sys
 from collections.abc import Iterable
-from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from shared.files import atomic_write
+from tracker_proc.motformat import MotFormatError, load_detections, read_mot_file
+from tracker_proc.sources import SequenceInfo
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp")
 
 
-class MotFormatError(ValueError):
-    """A MOTChallenge file or folder does not follow the format."""
-
-
-def read_mot_file(path: str | os.PathLike, min_cols: int = 6) -> np.ndarray:
-    """Read a MOTChallenge text file (det, gt or results) into an ``(N, 10)`` float64 array.
-
-    Rows shorter than 10 columns are padded with -1 (MOT16+ gt files have 9). Blank lines are
-    skipped. Any other line that is not ``min_cols`` or more comma-separated numbers raises
-    :class:`MotFormatError` naming ``path:line``.
-    """
-    return read_mot_rows(path, min_cols)[0]
-
-
-def read_mot_rows(path: str | os.PathLike, min_cols: int = 6) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`read_mot_file`, with the 1-based line number of each row (an ``(N,)`` int array),
-    so that later checks can name the line at fault."""
-    path = Path(path)
-    rows: list[list[float]] = []
-    linenos: list[int] = []
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MotFormatError(f"{path}: cannot read: {exc}") from exc
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line:
-            continue
-        parts = [p.strip() for p in line.replace(" ", ",").split(",") if p.strip()]
-        if len(parts) < min_cols or len(parts) > 10:
-            raise MotFormatError(
-                f"{path}:{lineno}: expected {min_cols} to 10 comma-separated numbers, "
-                f"got {len(parts)}: {line[:80]!r}"
-            )
-        try:
-            values = [float(p) for p in parts]
-        except ValueError:
-            raise MotFormatError(f"{path}:{lineno}: not a number in {line[:80]!r}") from None
-        if not all(np.isfinite(values)):
-            raise MotFormatError(f"{path}:{lineno}: non-finite value in {line[:80]!r}")
-        if values[0] < 1 or values[0] != int(values[0]):
-            raise MotFormatError(
-                f"{path}:{lineno}: frame must be a positive integer, got {parts[0]}")
-        rows.append(values + [-1.0] * (10 - len(values)))
-        linenos.append(lineno)
-    if not rows:
-        return np.zeros((0, 10), dtype=np.float64), np.zeros(0, dtype=np.int64)
-    return np.asarray(rows, dtype=np.float64), np.asarray(linenos, dtype=np.int64)
-
-
-def detections_by_frame(rows: np.ndarray) -> dict[int, np.ndarray]:
-    """Detection rows (:func:`read_mot_file`) grouped as frame -> ``(N, 5)`` array of
-    ``x, y, w, h, score``, each frame's rows in file order."""
-    detections: dict[int, np.ndarray] = {}
-    if len(rows):
-        rows = rows[np.argsort(rows[:, 0], kind="stable")]
-        frames = rows[:, 0].astype(int)
-        for f in np.unique(frames):
-            detections[int(f)] = rows[frames == f][:, [2, 3, 4, 5, 6]].copy()
-    return detections
-
-
-def write_results(path: str | os.PathLike, rows: Iterable[Seq[float]]) -> None:
-    """Write tracker output as ``frame,id,x,y,w,h,1,-1,-1,-1`` lines, atomically and durably
-    (:func:`shared.files.atomic_write`).
-
-    ``rows`` holds ``(frame, id, x, y, w, h)``; they are sorted by frame then id so that the file
-    is a pure function of the rows, whatever order they came in.
-    """
-    path = Path(path)
-    ordered = sorted((int(r[0]), int(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]))
-                     for r in rows)
-    text = "".join(f"{f},{i},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,-1,-1,-1\n"
-                   for f, i, x, y, w, h in ordered)
-    atomic_write(path, lambda fh: fh.write(text.encode()))
-
-
-@dataclass
-class SequenceInfo:
-    """What ``seqinfo.ini`` says, or what could be inferred from the folder."""
-
-    name: str
-    im_dir: str = "img1"
-    frame_rate: float = 30.0
-    length: int = 0
-    width: int = 0
-    height: int = 0
-    im_ext: str = ".jpg"
-
-
 @dataclass
 class Sequence:
-    """A MOTChallenge sequence on disk.
+    """A MOTChallenge sequence on disk; a :class:`~tracker_proc.sources.Source`.
 
     Attributes
     ----------
@@ -145,10 +54,19 @@ class Sequence:
     notes: list[str] = field(default_factory=list)
     gt: np.ndarray | None = field(default=None, repr=False)
     _size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) of frame 1
+    live = False  # a folder ends at its last image
+    detects = False  # its detections are read, not computed
 
     @property
     def name(self) -> str:
         return self.info.name
+
+    @property
+    def where(self) -> str:
+        return str(self.root)
+
+    def close(self) -> None:
+        """Nothing is held open between frames."""
 
     @property
     def num_frames(self) -> int:
@@ -289,70 +207,6 @@ def _check_images(root: Path, info: SequenceInfo, names: set[str], stated: bool)
             raise MotFormatError(
                 f"{root / 'seqinfo.ini'}: seqLength={info.length}, but {im_dir} holds "
                 f"{len(beyond)} more frames (up to {beyond[-1]})")
-
-
-def load_detections(det_path: Path, length: int | None,
-                    ) -> tuple[dict[int, np.ndarray], dict[str, int], list[str]]:
-    """A detections file (a folder's ``det/det.txt``, a video's ``--det``) parsed and vetted
-    (:func:`_vet_detections`): the rows by frame (:func:`detections_by_frame`), the rows
-    skipped by reason and the notes. ``length``: the sequence's last frame, or None when it is
-    not known (a video's container only estimates it), which keeps rows of any frame."""
-    rows, lines = read_mot_rows(det_path)
-    skipped: dict[str, int] = {}
-    notes: list[str] = []
-    if len(rows):
-        rows = _vet_detections(det_path, rows, lines, length, skipped, notes)
-    return detections_by_frame(rows), skipped, notes
-
-
-def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length: int | None,
-                    skipped: dict[str, int], notes: list[str]) -> np.ndarray:
-    """Leave out the rows no frame can use, counted in ``skipped`` and noted once per kind
-    (naming the first line); note rows out of frame order (they are sorted, not refused) and
-    scores that are not probabilities (:func:`_unscored_unless_probabilities`). ``length``
-    None: no check of rows beyond the end."""
-    if len(rows) > 1 and (back := np.flatnonzero(np.diff(rows[:, 0]) < 0)).size:
-        i = back[0] + 1
-        notes.append(f"{det_path}:{lines[i]}: frame {rows[i, 0]:.0f} after frame "
-                     f"{rows[i - 1, 0]:.0f}: rows are out of frame order (taken in frame order)")
-    checks = (
-        ("invalid_boxes", lambda r: (r[:, 4] <= 0) | (r[:, 5] <= 0),
-         lambda r: f"a box of zero or negative size (w {r[4]:g}, h {r[5]:g})"),
-        ("rows_beyond_end", lambda r: r[:, 0] > (sys.maxsize if length is None else length),
-         lambda r: f"frame {r[0]:.0f} is beyond the sequence's last frame, {length}"),
-    )
-    for key, test, what in checks:
-        bad = test(rows)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            skipped[key] = int(bad.sum())
-            notes.append(f"{det_path}:{lines[i]}: {what(rows[i])}: {skipped[key]} such rows "
-                         f"skipped (run.json {key})")
-            rows, lines = rows[~bad], lines[~bad]
-    return _unscored_unless_probabilities(det_path, rows, lines, notes)
-
-
-def _unscored_unless_probabilities(det_path: Path, rows: np.ndarray, lines: np.ndarray,
-                                   notes: list[str]) -> np.ndarray:
-    """The file's scores, or -1 (MOTChallenge's "no score") for all of them where any score
-    other than -1 lies outside ``[0, 1]``.
-
-    Thresholds such as the hybrid tracker's confident 0.5 only mean something for a probability.
-    Raw detector scores (DPM's SVM margins, ACF's boosted sums) share no scale with it, and
-    taking the few that happen to fall in ``[0, 1]`` as probabilities would drop or demote
-    detections by accident; such a file is treated as a detector without scores instead.
-    """
-    s = rows[:, 6]
-    odd = (s != -1) & ((s < 0) | (s > 1))
-    if not odd.any():
-        return rows
-    i = int(np.flatnonzero(odd)[0])
-    notes.append(f"{det_path}:{lines[i]}: score {s[i]:g} is outside [0, 1] ({int(odd.sum())} "
-                 "such rows): the file's scores are not probabilities, so none is used (every "
-                 "detection counts as confident; rescale them to [0, 1] to use them)")
-    rows = rows.copy()
-    rows[:, 6] = -1.0
-    return rows
 
 
 def load_sequence(root: str | os.PathLike) -> Sequence:
