@@ -113,6 +113,7 @@ def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> d
     from tracker_proc.motformat import read_mot_file, write_results
     from tracker_proc.patches import crop_patches
     from tracker_proc.sources.folder import load_sequence
+    from tracker_proc.trackers import redescribe
     from tracker_proc.trackers.paper import PaperTracker
 
     device = configure_torch("auto", 0, 0, share=False)  # alone on the machine: every core
@@ -142,7 +143,7 @@ def worker_sequential(seq_dir: str, max_frames: int | None, precision: str) -> d
         if learner.version != describer.version:
             weights = learner.state()
             if describer.swap(weights, learner.version, state_digest(weights)):
-                tracker.redescribe(describe)
+                redescribe(tracker, describe)
     seconds = time.perf_counter() - t0
     out: dict = {"fps": n / seconds, "frames": n, "steps": learner.batches,
                  "precision": precision, "patches": patches_seen, "described": described}

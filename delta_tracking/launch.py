@@ -36,6 +36,7 @@ from tracker_proc.options import (
     add_output_args,
     add_tracker_args,
     add_video_args,
+    check_realtime,
     check_tracker_args,
     check_video_args,
     output_flags,
@@ -90,7 +91,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not args.seq and not args.replay and not args.video and args.camera is None:
         p.error("--seq, --video or --camera is required (or --replay FILE)")
-    if problem := check_video_args(args) or check_tracker_args(args):
+    if problem := (check_video_args(args) or check_tracker_args(args)
+                   or check_realtime(args, learning=not args.no_learning)):
         p.error(problem)
     if args.record and args.no_learning:
         p.error("--record: with --no-learning nothing crosses the wire")

@@ -176,6 +176,7 @@ class Tracker:
         from tracker_proc.describer import HotSwapDescriber
         from tracker_proc.link import LearnerLink
         from tracker_proc.run import SequenceRun
+        from tracker_proc.trackers import shares_descriptors
 
         # As the tracker process does: threads (half the cores beside a learner), and in
         # deterministic mode seeds and deterministic kernels, for this whole process.
@@ -188,7 +189,7 @@ class Tracker:
         if self.learning:
             spec = arch_spec(self.model)
             hello = P.Hello(stream=self.stream, model=self.model, patch_size=spec.patch_size,
-                            norm=spec.norm)
+                            norm=spec.norm, descriptors=shares_descriptors(self.config))
             link = LearnerLink(self._endpoint(), hello, mode=self.mode, lag=self.lag,
                                timeout=self.learner_timeout, curve=self._curve_keys(),
                                reconnect_wait=self._reconnect_wait())

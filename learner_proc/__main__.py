@@ -211,8 +211,8 @@ def _inject_fault(learner, spec: str) -> None:
     frame, name = spec.split(":")
     observe, sig = learner.observe, getattr(signal, f"SIG{name}")
 
-    def faulty(stream: str, at: int, patches):
-        report = observe(stream, at, patches)
+    def faulty(stream: str, at: int, patches, descriptors=None):
+        report = observe(stream, at, patches, descriptors)
         if at == int(frame):
             os.kill(os.getpid(), sig)
         return report

@@ -359,7 +359,8 @@ class LearnerServer:
             norm=self.spec.norm, model_version=self.learner.version,
             digest=self.weights_digest(),
             batch_size=self.learner.config.batch_size,
-            buffer_length=self.learner.config.buffer_length))
+            buffer_length=self.learner.config.buffer_length,
+            descriptors=msg.descriptors))  # offered: taken (PROTOCOL.md §4 frame)
         self.log(f"stream {msg.stream!r} connected")
 
     def _seq_start(self, identity: bytes, s: Session, msg: P.SeqStart) -> None:
@@ -392,6 +393,13 @@ class LearnerServer:
         if msg.frame <= s.last_frame:
             raise P.ProtocolError(f"frame: frame {msg.frame} does not follow frame {s.last_frame}")
         self._check_patches(msg.patches, "frame")
+        if msg.descriptors is not None:
+            if not s.hello.descriptors:
+                raise P.ProtocolError("frame: descriptors from a stream whose hello did not "
+                                      "offer them")
+            if msg.descriptors.shape[1] != self.spec.dim:
+                raise P.ProtocolError(f"frame: descriptors of {msg.descriptors.shape[1]} "
+                                      f"dimensions, {self.learner.arch}'s have {self.spec.dim}")
         if s.hello.learn and msg.labels is not None:
             try:
                 self.learner.label(s.hello.stream, msg.labels_frame, msg.labels)
@@ -400,7 +408,9 @@ class LearnerServer:
                                       f"{exc}") from None
         s.last_frame = msg.frame
         if s.hello.learn:
-            report = self.learner.observe(s.hello.stream, msg.frame, msg.patches)
+            # The tracker's descriptors, where it sent them, spare describing the frame again.
+            report = self.learner.observe(s.hello.stream, msg.frame, msg.patches,
+                                          msg.descriptors)
             if report.skipped:
                 self.log(f"{s.hello.stream}/{msg.seq} frame {msg.frame}: {report.skipped} "
                          f"step(s) skipped ({self.learner.last_skip}), the model kept as it "

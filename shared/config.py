@@ -89,13 +89,23 @@ class HybridConfig:
     interpolate: bool = field(default=True, metadata={
         "help": "report the frames a re-identified track coasted through (smoothed, else "
                 "linear), in the results file only: never used to associate"})
+    swap_spread: int = field(default=4, metadata={
+        "help": "frames a weight swap is spread over: the tracker's memory is re-described "
+                "under the new weights in the background and they are put in use this many "
+                "frames after they came (deterministic; async: as soon as that is done), so "
+                "no frame waits on it; 0: at once, before the frame they came at"})
+    share_descriptors: bool = field(default=False, metadata={
+        "help": "send the learner the descriptors the tracker computed with each frame, so "
+                "that it builds its selective buffers from them (weights --lag frames older) "
+                "instead of describing every frame again"})
     label_tracks: bool = field(default=False, metadata={
         "help": "tell the learner which confirmed track each patch belongs to, so that it "
                 "self-labels triplets across the gaps that break its own buffers"})
 
     def __post_init__(self) -> None:
         """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""
-        at_least = {"min_hits": 1, "memory": 1, "gate_window": 1, "max_lost_s": 0, "gate_k": 0}
+        at_least = {"min_hits": 1, "memory": 1, "gate_window": 1, "max_lost_s": 0, "gate_k": 0,
+                    "swap_spread": 0}
         above_zero = ("gate_prior", "std_position", "std_velocity", "reference_fps")
         fractions = ("appearance_weight", "min_iou", "vouch_iou")
         for f in fields(self):

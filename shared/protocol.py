@@ -59,6 +59,9 @@ class Hello:
     norm: str = "imagenet"
     learn: bool = True
     weights: bool = True  # whether the stream wants weight updates pushed to it
+    # Whether it would send its own descriptors with each frame (§4 frame), if the learner
+    # takes them (the welcome says).
+    descriptors: bool = False
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,8 @@ class Welcome:
     digest: str
     batch_size: int
     buffer_length: int
+    # The hello offered descriptors and this learner takes them: frames may carry them.
+    descriptors: bool = False
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,9 @@ class Frame:
     ``labels`` (optional): the tracker's identities for the patches of frame ``labels_frame``,
     the frame it sent before this one (known only once that frame was associated), one int per
     patch, 0 for none; the learner may self-label triplets from them (docs/PROTOCOL.md §4).
+    ``descriptors`` (optional, to a learner whose welcome took them): the tracker's ``(N, D)``
+    float32 unit descriptors of the patches, under its model version ``descriptors_version``;
+    the learner builds its selective buffers from them instead of describing the patches again.
     """
 
     TYPE: ClassVar[str] = "frame"
@@ -105,6 +113,8 @@ class Frame:
     patches: np.ndarray = field(repr=False)
     labels_frame: int = 0
     labels: tuple[int, ...] | None = None
+    descriptors: np.ndarray | None = field(default=None, repr=False)
+    descriptors_version: int = 0
 
 
 @dataclass(frozen=True)
@@ -228,7 +238,9 @@ MESSAGE_TYPES: dict[str, type] = {
 
 
 # Optional fields added to v1 (§10) that are left out of the header when at their default.
-_OMITTED_AT_DEFAULT: dict[str, tuple[str, ...]] = {"seq_done": ("skipped",)}
+_OMITTED_AT_DEFAULT: dict[str, tuple[str, ...]] = {"seq_done": ("skipped",),
+                                                    "hello": ("descriptors",),
+                                                    "welcome": ("descriptors",)}
 
 
 def _header(msg: Message, **fields: Any) -> bytes:
@@ -249,11 +261,16 @@ def encode(msg: Message) -> list[Part]:
         patches = _le(msg.patches, "u1")
         boxes = np.asarray(msg.boxes, dtype=np.float64).reshape(-1, 4)
         n, s = (patches.shape[0], patches.shape[1]) if patches.ndim == 4 else (0, 0)
-        extra = {} if msg.labels is None else {"labels_frame": int(msg.labels_frame),
-                                               "labels": [int(i) for i in msg.labels]}
+        extra: dict[str, Any] = {} if msg.labels is None else {
+            "labels_frame": int(msg.labels_frame), "labels": [int(i) for i in msg.labels]}
+        parts: list[Part] = [patches]
+        if msg.descriptors is not None:
+            d = _le(msg.descriptors, "f4").reshape(n, -1)
+            extra.update(dim=int(d.shape[1]), descriptors_version=int(msg.descriptors_version))
+            parts.append(d)
         head = _header(msg, stream=msg.stream, seq=msg.seq, frame=int(msg.frame), count=int(n),
                        patch_size=int(s), boxes=boxes.ravel().tolist(), **extra)
-        return [head, patches]
+        return [head, *parts]
     if isinstance(msg, Describe):
         patches = _le(msg.patches, "u1")
         n, s = (patches.shape[0], patches.shape[1]) if patches.ndim == 4 else (0, 0)
@@ -355,6 +372,18 @@ def _patches(h: Mapping[str, Any], parts: Sequence[Part]) -> np.ndarray:
     if count and not side:
         raise ProtocolError(f"{h['type']}: patch_size must be positive")
     return np.frombuffer(buf, dtype=np.uint8).reshape(count, side, side, 3)
+
+
+def _descriptors(h: Mapping[str, Any], part: Part) -> np.ndarray:
+    """The ``(count, dim)`` little-endian float32 buffer of a ``frame`` or ``descriptors``."""
+    count, dim = _nonneg(h, "count", upper=MAX_PATCHES), _nonneg(h, "dim", upper=1 << 20)
+    if part_view(part).nbytes != count * dim * 4:
+        raise ProtocolError(f"{h['type']}: descriptor buffer has {part_view(part).nbytes} "
+                            f"bytes, {count}x{dim} float32 need {count * dim * 4}")
+    d = np.frombuffer(part_view(part), dtype="<f4").reshape(count, dim)
+    if not np.isfinite(d).all():
+        raise ProtocolError(f"{h['type']}: descriptors hold non-finite values")
+    return d
 
 
 def _int_list(h: Mapping[str, Any], key: str, upper: int) -> list[int]:
@@ -489,17 +518,25 @@ def decode(parts: Sequence[Part]) -> Message:
         return Hello(stream=_name(h, "stream"), model=_name(h, "model"),
                      patch_size=_nonneg(h, "patch_size", upper=MAX_PATCH_SIDE),
                      norm=_name(h, "norm"), learn=_get(h, "learn", bool, default=True),
-                     weights=_get(h, "weights", bool, default=True))
+                     weights=_get(h, "weights", bool, default=True),
+                     descriptors=_get(h, "descriptors", bool, default=False))
     if kind == "welcome":
         return Welcome(stream=_name(h, "stream"), model=_name(h, "model"),
                        patch_size=_nonneg(h, "patch_size"), norm=_name(h, "norm"),
                        model_version=_nonneg(h, "model_version"), digest=_get(h, "digest", str),
                        batch_size=_nonneg(h, "batch_size"),
-                       buffer_length=_nonneg(h, "buffer_length"))
+                       buffer_length=_nonneg(h, "buffer_length"),
+                       descriptors=_get(h, "descriptors", bool, default=False))
     if kind == "seq_start":
         return SeqStart(stream=_name(h, "stream"), seq=_name(h, "seq"),
                         reset=_get(h, "reset", bool, default=True))
     if kind == "frame":
+        descriptors = None
+        if "dim" in h:  # a second buffer: the tracker's descriptors of the patches
+            if len(rest) != 2:
+                raise ProtocolError(f"frame: with 'dim', expected a patch buffer and a "
+                                    f"descriptor buffer after the header, got {len(rest)}")
+            descriptors, rest = _descriptors(h, rest[1]), rest[:1]
         patches = _patches(h, rest)
         boxes = _float_list(h, "boxes", 4 * patches.shape[0]).reshape(-1, 4)
         frame = _nonneg(h, "frame", lower=1)
@@ -512,7 +549,9 @@ def decode(parts: Sequence[Part]) -> Message:
         return Frame(stream=_name(h, "stream"), seq=_name(h, "seq"), frame=frame, boxes=boxes,
                      patches=patches,
                      labels_frame=h["labels_frame"] if labels is not None else 0,
-                     labels=labels)
+                     labels=labels, descriptors=descriptors,
+                     descriptors_version=_nonneg(h, "descriptors_version")
+                     if descriptors is not None else 0)
     if kind == "ack":
         return Ack(stream=_name(h, "stream"), seq=_name(h, "seq"), frame=_nonneg(h, "frame"),
                    model_version=_nonneg(h, "model_version"))
@@ -534,10 +573,10 @@ def decode(parts: Sequence[Part]) -> Message:
         return Describe(stream=_name(h, "stream"), request=_nonneg(h, "request"),
                         patches=_patches(h, rest))
     if kind == "descriptors":
-        count, dim = _nonneg(h, "count", upper=MAX_PATCHES), _nonneg(h, "dim", upper=1 << 20)
-        if len(rest) != 1 or part_view(rest[0]).nbytes != count * dim * 4:
-            raise ProtocolError(f"descriptors: expected one buffer of {count}x{dim} float32")
-        d = np.frombuffer(part_view(rest[0]), dtype="<f4").reshape(count, dim)
+        if len(rest) != 1:
+            raise ProtocolError(f"descriptors: expected one buffer after the header, got "
+                                f"{len(rest)}")
+        d = _descriptors(h, rest[0])
         return Descriptors(stream=_name(h, "stream"), request=_nonneg(h, "request"),
                            model_version=_nonneg(h, "model_version"), descriptors=d)
     if kind == "bye":

@@ -3,6 +3,7 @@ import pytest
 
 from shared.config import TrackerConfig
 from shared.distance import cosine_distance_np
+from tracker_proc.trackers import redescribe
 from tracker_proc.trackers.association import min_cost_matching
 from tracker_proc.trackers.paper import PaperTracker
 
@@ -131,7 +132,7 @@ def test_short_tracks_are_erased_from_results():
 def test_redescribe_replaces_live_descriptors():
     tr = Tracker()
     step(tr, 1, [[1, 0]])
-    tr.redescribe(lambda patches: unit(*[[0, 1]] * len(patches)))
+    redescribe(tr, lambda patches: unit(*[[0, 1]] * len(patches)))
     assert step(tr, 2, [[0, 1]]) == [1]
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shared.config import HybridConfig
-from tracker_proc.trackers import FrameTracks
+from tracker_proc.trackers import FrameTracks, redescribe
 from tracker_proc.trackers.appearance import AdaptiveGate, AppearanceMemory
 from tracker_proc.trackers.hybrid import (
     CONFIRMED,
@@ -267,10 +267,28 @@ def test_redescribe_recomputes_every_remembered_descriptor():
         calls.append(len(patches))
         return np.tile(_desc(5), (len(patches), 1))
 
-    tr.redescribe(describe)
+    redescribe(tr, describe)
     assert calls == [4]  # one batch: 2 tracks x 2 remembered patches
     for t in tr.live:
         np.testing.assert_allclose(t.memory.template, _desc(5))
+
+
+def test_kept_patches_come_back_by_key():
+    """What a weight swap makes stale, named by keys that grow: ``after`` gives what came
+    since; a refresh replaces by key and leaves the others as they were."""
+    tr = HybridTracker(HybridConfig(memory=2), frame_rate=10)
+    for f in range(1, 4):
+        _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
+    keys, patches = tr.kept()
+    assert len(keys) == len(patches) == 4 and len(set(keys)) == 4
+    last = max(keys)
+    _frame(tr, 4, [(0, 100, 50), (1, 300, 50)])
+    new, _ = tr.kept(after=last)
+    assert len(new) == 2 and min(new) > last
+    tr.refresh({new[0]: _desc(7)})  # track 0's newest patch only
+    mem = tr.live[0].memory
+    np.testing.assert_allclose(mem.descriptors(), np.stack([_desc(0), _desc(7)]))
+    np.testing.assert_allclose(tr.live[1].memory.descriptors(), np.stack([_desc(1)] * 2))
 
 
 def test_memory_template_is_the_normalised_mean_of_the_last_patches():

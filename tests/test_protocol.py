@@ -39,6 +39,36 @@ def test_frame_labels_roundtrip():
     assert P.decode([head, b""]).labels == ()  # a frame of no patches: none to label
 
 
+def test_frame_descriptors_roundtrip_and_are_checked():
+    """A tracker's own descriptors ride as a second buffer, named by 'dim'; a hello and a
+    welcome that do not offer or take them send exactly the bytes they always did."""
+    patches = np.zeros((2, 4, 4, 3), np.uint8)
+    d = np.eye(2, 5, dtype=np.float32)
+    msg = P.Frame(stream="s", seq="q", frame=7, boxes=np.zeros((2, 4)), patches=patches,
+                  descriptors=d, descriptors_version=3)
+    parts = P.encode(msg)
+    assert len(parts) == 3 and msgpack.unpackb(parts[0])["dim"] == 5
+    out = roundtrip(msg)
+    np.testing.assert_array_equal(out.descriptors, d)
+    assert out.descriptors_version == 3
+    plain = roundtrip(P.Frame(stream="s", seq="q", frame=7, boxes=np.zeros((2, 4)),
+                              patches=patches))
+    assert plain.descriptors is None and plain.descriptors_version == 0
+    head, pbuf, dbuf = (bytes(memoryview(p).cast("B")) for p in parts)
+    with pytest.raises(P.ProtocolError, match="descriptor buffer has 36 bytes"):
+        P.decode([head, pbuf, dbuf[:-4]])
+    with pytest.raises(P.ProtocolError, match="expected a patch buffer and a descriptor"):
+        P.decode([head, pbuf])
+    bad = np.full((2, 5), np.nan, np.float32).tobytes()
+    with pytest.raises(P.ProtocolError, match="non-finite"):
+        P.decode([head, pbuf, bad])
+    hello = P.Hello(stream="s", model="alexnet3", patch_size=227)
+    assert "descriptors" not in msgpack.unpackb(P.encode(hello)[0])
+    offered = roundtrip(P.Hello(stream="s", model="alexnet3", patch_size=227,
+                                descriptors=True))
+    assert offered.descriptors is True and roundtrip(hello).descriptors is False
+
+
 def test_weights_roundtrip_checks_digest():
     tensors = {"0.weight": np.arange(24, dtype=np.float32).reshape(2, 3, 2, 2),
                "0.bias": np.ones(2, dtype=np.float32)}

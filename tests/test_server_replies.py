@@ -215,6 +215,38 @@ def test_labels_of_the_wrong_count_are_bad_call_and_change_nothing(srv):
     assert list(srv.learner.streams[name].tracks) == [4, 5]
 
 
+def test_descriptors_are_taken_when_offered_and_refused_otherwise(srv, monkeypatch):
+    """A hello that offers descriptors is welcomed with them taken, and the learner builds its
+    buffers from those a frame brings instead of describing the patches; without the offer,
+    or of the wrong dimension, a frame's descriptors are bad_call and change nothing."""
+    sock, name = srv.dealer(), next(srv.names)
+    hello = P.Hello(stream=name, model=ARCH, patch_size=SIDE, norm=SPEC.norm, weights=False,
+                    descriptors=True)
+    assert srv.ask(sock, P.encode(hello)).descriptors is True
+    assert isinstance(srv.ask(sock, P.encode(P.SeqStart(stream=name, seq="d", reset=False))),
+                      P.Ack)
+    patches = np.zeros((2, SIDE, SIDE, 3), np.uint8)
+    seen = []
+    observe = srv.learner.observe
+    monkeypatch.setattr(srv.learner, "observe",
+                        lambda *a: seen.append(a[3]) or observe(*a))
+    d = np.eye(2, SPEC.dim, dtype=np.float32)
+    frame = P.Frame(stream=name, seq="d", frame=1, boxes=np.zeros((2, 4)), patches=patches,
+                    descriptors=d)
+    assert isinstance(srv.ask(sock, P.encode(frame)), P.Ack)
+    np.testing.assert_array_equal(seen[-1], d)
+    wrong = P.Frame(stream=name, seq="d", frame=2, boxes=np.zeros((2, 4)), patches=patches,
+                    descriptors=d[:, :7])
+    assert "7 dimensions" in expect_error(srv, sock, P.encode(wrong), "bad_call",
+                                          "frame").message
+    other, other_name = srv.session(seq="e")  # no offer in its hello
+    frame = P.Frame(stream=other_name, seq="e", frame=1, boxes=np.zeros((2, 4)),
+                    patches=patches, descriptors=d)
+    assert "did not offer them" in expect_error(srv, other, P.encode(frame), "bad_call",
+                                                "frame").message
+    assert len(seen) == 1
+
+
 def test_negative_box_values_are_accepted(srv):
     sock, name = srv.session(seq="q")
     patches = np.full((1, SIDE, SIDE, 3), 9, np.uint8)

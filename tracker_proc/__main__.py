@@ -14,6 +14,7 @@ from tracker_proc.options import (
     add_output_args,
     add_tracker_args,
     add_video_args,
+    check_realtime,
     check_tracker_args,
     check_video_args,
     tracker_config,
@@ -49,7 +50,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not args.seq and not args.video and args.camera is None:
         p.error("give --seq, --video or --camera")
-    if problem := check_video_args(args) or check_tracker_args(args):
+    if problem := (check_video_args(args) or check_tracker_args(args)
+                   or check_realtime(args, learning=bool(args.endpoint))):
         p.error(problem)
     return args
 
@@ -58,6 +60,8 @@ def summary_line(report) -> str:
     m = report.metrics
     parts = [f"{report.sequence}: {report.frames} frames at {report.fps:.2f} fps",
              f"{report.tracks} tracks", f"{len(report.swaps)} weight swaps"]
+    if report.frames_skipped:
+        parts.append(f"{report.frames_skipped} frames skipped (--realtime)")
     if report.dropped:
         parts.append(f"{report.dropped} observations dropped")
     if report.learner:
@@ -120,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     from tracker_proc.sources.detectors import DetectorError
     from tracker_proc.sources.folder import find_sequences, load_sequence, sequence_name
     from tracker_proc.sources.video import source_name
+    from tracker_proc.trackers import shares_descriptors
 
     def log(msg: str) -> None:
         print(f"[tracker] {msg}", file=sys.stderr, flush=True)
@@ -161,8 +166,9 @@ def main(argv: list[str] | None = None) -> int:
             recorder = Recorder(args.record, side="tracker", stream=args.stream,
                                 meta={**json.loads(args.record_meta),
                                       "platform": float_platform(device)})
-        link = LearnerLink(args.endpoint, P.Hello(stream=args.stream, model=args.model,
-                                                  patch_size=spec.patch_size, norm=spec.norm),
+        hello = P.Hello(stream=args.stream, model=args.model, patch_size=spec.patch_size,
+                        norm=spec.norm, descriptors=shares_descriptors(tracker_config(args)))
+        link = LearnerLink(args.endpoint, hello,
                            mode=args.mode, lag=args.lag, timeout=args.learner_timeout,
                            record=recorder.write if recorder else None,
                            reconnect_wait=args.reconnect_wait, curve=curve)
@@ -180,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
                                    trace=Path(args.learner_trace) if args.learner_trace else None,
                                    stream=args.stream)
                 report = track_sequence(seq, describer, out, config=tracker_config(args),
-                                        link=link, max_frames=args.max_frames, sinks=sinks)
+                                        link=link, max_frames=args.max_frames, sinks=sinks,
+                                        realtime=args.realtime)
             finally:
                 seq.close()
             reports.append(report)

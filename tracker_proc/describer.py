@@ -14,7 +14,9 @@ from shared.models import build_model, describe, for_inference, load_state, mode
 class HotSwapDescriber:
     """Two copies of the model: ``describe`` uses the active one, ``swap`` loads new weights into
     the spare and then exchanges references, so a frame is never described with half-loaded
-    weights and no weights are copied while describing.
+    weights and no weights are copied while describing. ``stage`` and ``commit`` are the two
+    halves of a swap, for a caller that describes with the new weights before it uses them
+    (:mod:`tracker_proc.swap`).
 
     Attributes
     ----------
@@ -37,6 +39,7 @@ class HotSwapDescriber:
         self.spare = for_inference(build_model(arch, pretrained).to(self.device), precision)
         self.version = 0
         self.digest = self._pretrained_digest
+        self._staged: tuple[int, str] | None = None  # version, digest in the spare model
 
     def describe(self, patches: np.ndarray) -> np.ndarray:
         return describe(self.active, patches, self.device, precision=self.precision)
@@ -47,13 +50,32 @@ class HotSwapDescriber:
 
     def swap(self, tensors: Mapping[str, np.ndarray], version: int, digest: str) -> bool:
         """Make ``tensors`` the active weights; returns False when they already are."""
+        if not self.stage(tensors, version, digest):
+            return False
+        self.commit()
+        return True
+
+    def stage(self, tensors: Mapping[str, np.ndarray], version: int, digest: str) -> bool:
+        """Load ``tensors`` into the spare model, for :meth:`describe_staged` and then
+        :meth:`commit`; the active weights stay in use meanwhile. Returns False, and stages
+        nothing, when they are the active weights already."""
         if digest == self.digest:
             self.version = version
+            self._staged = None
             return False
         load_state(self.spare, tensors)
-        self.active, self.spare = self.spare, self.active
-        self.version, self.digest = version, digest
+        self._staged = (version, digest)
         return True
+
+    def describe_staged(self, patches: np.ndarray) -> np.ndarray:
+        """Descriptors under the staged weights (any thread: the active model is not used)."""
+        return describe(self.spare, patches, self.device, precision=self.precision)
+
+    def commit(self) -> None:
+        """Put the staged weights in use: the two models are exchanged."""
+        assert self._staged is not None, "nothing staged"
+        self.active, self.spare = self.spare, self.active
+        (self.version, self.digest), self._staged = self._staged, None
 
     def reset(self) -> bool:
         """Back to the pretrained weights (start of a sequence)."""

@@ -66,6 +66,7 @@ HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before goin
 LOSS_GRACE_MS = 100  # on a loss, messages already arriving on the data connection are taken in
 
 Labels = tuple[int, list[int]]  # (frame, the tracker's identity of each of its patches; 0: none)
+Described = tuple[np.ndarray, int]  # (the tracker's descriptors of a frame's patches, version)
 
 
 class LearnerError(RuntimeError):
@@ -141,7 +142,8 @@ class DeterministicPolicy:
             del link._acks[f]
         for v in [v for v in link._weights if v < version]:
             del link._weights[v]
-        if (version != link.model_version or link._stale) and version not in link._weights:
+        have = max(link.model_version, link._held)  # in use, or taken to be used (a stage)
+        if (version != have or link._stale) and version not in link._weights:
             # Weights precede the ack naming them on this pipe, so these were never pushed to
             # us: we joined after they were published (another stream trained them), or they
             # were dropped on a full queue. Catch up with the learner's current weights.
@@ -239,10 +241,12 @@ class LearnerLink:
         self._last_ack = -1  # the highest frame of this sequence acknowledged (0: seq_start)
         # Deterministic mode: frames sent and not yet acknowledged, to resend to a restarted
         # learner; at most lag + 1, since the tracker waits for the ack of frame f - lag.
-        self._unacked: dict[int, tuple[np.ndarray, np.ndarray, Labels | None]] = {}
+        self._unacked: dict[int, tuple[np.ndarray, np.ndarray, Labels | None,
+                                       Described | None]] = {}
         self._gave_up = False  # deterministic: this sequence's one reconnection wait failed
         self._fresh = False  # connections opened since the loss, not yet used
         self._stale = False  # the version numbers in use are an earlier learner's
+        self._held = -1  # the newest version taken to be used later (hold()), -1: none
 
     @property
     def model_version(self) -> int:
@@ -262,6 +266,13 @@ class LearnerLink:
         self._arrived = {v: t for v, t in self._arrived.items() if v > version}
         self._model_version = version
         self._stale = False
+
+    def hold(self, version: int) -> None:
+        """Tell the link the tracker has taken the weights of ``version`` and will apply them
+        later (a staged swap, :mod:`tracker_proc.swap`): deterministic mode does not ask for
+        them again while acks name them before they are applied."""
+        self._held = max(self._held, version)
+        self._stale = False  # a version of the learner now answering
 
     @property
     def online(self) -> bool:
@@ -459,6 +470,7 @@ class LearnerLink:
         self._offline, self._fresh = "", False
         self._acks, self._weights, self._arrived = {}, {}, {}
         self._stale = True  # versions continue from the checkpoint: numbers may repeat
+        self._held = -1
         self.welcome, errors = None, len(self.stats.errors)
         try:
             self._send(self.hello, block=blocking)
@@ -549,7 +561,7 @@ class LearnerLink:
             self.seq = None
             self._try_reconnect(0)
         self.seq, self._acks, self._done, self.frame = seq, {}, None, 0
-        self._last_ack = -1
+        self._last_ack, self._held = -1, -1
         try:
             self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
                        block=self.policy.blocking_sends)
@@ -559,18 +571,27 @@ class LearnerLink:
         except LearnerLost:
             pass
 
+    @property
+    def takes_descriptors(self) -> bool:
+        """Whether the learner answering took this stream's offer of descriptors (its
+        welcome said so): :meth:`send_frame` then sends them with the patches."""
+        return bool(self.hello.descriptors and self.welcome and self.welcome.descriptors)
+
     def send_frame(self, frame: int, boxes: np.ndarray, patches: np.ndarray,
-                   labels: Labels | None = None) -> bool:
+                   labels: Labels | None = None, descriptors: Described | None = None,
+                   ) -> bool:
         """Stream one frame's patches; returns False when it was dropped (async mode, a full
         queue; any mode, the learner lost). ``labels``: ``(frame, ids)``, the tracker's
-        identities of an earlier frame's patches (:class:`shared.protocol.Frame`)."""
+        identities of an earlier frame's patches; ``descriptors``: ``(descriptors, model
+        version)``, the tracker's own, sent where the learner takes them
+        (:class:`shared.protocol.Frame`)."""
         self.frame = frame
         if self.policy.reconnect_blocking and self.reconnect_wait and not self._gave_up:
             # Until acknowledged (a restart resends).
-            self._unacked[frame] = (boxes, patches, labels)
+            self._unacked[frame] = (boxes, patches, labels, descriptors)
         try:
             ok = not self._offline and self._send(
-                self._frame_message(frame, boxes, patches, labels),
+                self._frame_message(frame, boxes, patches, labels, descriptors),
                 block=self.policy.blocking_sends)
         except LearnerLost:
             ok = False
@@ -581,10 +602,12 @@ class LearnerLink:
         return ok
 
     def _frame_message(self, frame: int, boxes: np.ndarray, patches: np.ndarray,
-                       labels: Labels | None) -> P.Frame:
+                       labels: Labels | None, descriptors: Described | None) -> P.Frame:
+        desc, version = descriptors if descriptors and self.takes_descriptors else (None, 0)
         return P.Frame(stream=self.hello.stream, seq=self.seq, frame=frame, boxes=boxes,
                        patches=patches, labels_frame=labels[0] if labels else 0,
-                       labels=tuple(labels[1]) if labels else None)
+                       labels=tuple(labels[1]) if labels else None, descriptors=desc,
+                       descriptors_version=version)
 
     def weights_due(self, frame: int) -> P.Weights | None:
         """The weights to use from frame ``frame`` on, or None to keep the current ones.

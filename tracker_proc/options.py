@@ -139,6 +139,11 @@ def add_video_args(p: argparse.ArgumentParser) -> None:
                         "1/24 of the frame height; hog 96, the frame at its own size)")
     g.add_argument("--detector-weights", metavar="PATH",
                    help="local copy of the torchvision detector's .pth")
+    g.add_argument("--realtime", action="store_true",
+                   help="deliver --seq folders and --video files at their own frame rate, as "
+                        "a camera would: frames that arrive while the tracker is busy are "
+                        "skipped (run.json frames_skipped, skipped); with learning, needs "
+                        "--mode async (deterministic mode waits for the learner)")
 
 
 def video_flags(args: argparse.Namespace) -> list[str]:
@@ -154,7 +159,19 @@ def video_flags(args: argparse.Namespace) -> list[str]:
     flags += ["--detector", args.detector]
     if args.min_person is not None:
         flags += ["--min-person", str(args.min_person)]
+    if args.realtime:
+        flags.append("--realtime")
     return flags
+
+
+def check_realtime(args: argparse.Namespace, learning: bool) -> str | None:
+    """What is wrong with ``--realtime`` here, or None: a deterministic run waits for its
+    learner, so which frames a camera's pace skips would depend on timing, and its results
+    would no longer be a pure function of its inputs."""
+    if args.realtime and learning and args.mode == "deterministic":
+        return ("--realtime skips the frames that arrive while the tracker is busy, which "
+                "depends on timing: with learning it needs --mode async")
+    return None
 
 
 def check_video_args(args: argparse.Namespace) -> str | None:

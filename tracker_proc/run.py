@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Iterator
 from collections.abc import Sequence as Seq
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -23,6 +24,7 @@ from tqdm import tqdm
 
 from shared.archs import arch_spec
 from shared.config import HybridConfig, TrackerConfig
+from shared.protocol import Weights
 from shared.runtime import release_free_memory
 from tracker_proc.describer import HotSwapDescriber
 from tracker_proc.link import LearnerLink
@@ -32,8 +34,10 @@ from tracker_proc.patches import crop_patches
 from tracker_proc.sinks import FrameView, Sink
 from tracker_proc.sinks.online import OnlineRows
 from tracker_proc.sources import Source
+from tracker_proc.sources.paced import Pace
 from tracker_proc.stopwatch import Stopwatch
-from tracker_proc.trackers import FrameTracks, Row, make_tracker
+from tracker_proc.swap import StagedSwap
+from tracker_proc.trackers import FrameTracks, Row, make_tracker, redescribe
 
 
 @dataclass
@@ -42,7 +46,12 @@ class SequenceReport:
 
     sequence: str
     tracker: str = "hybrid"  # whose rules: "hybrid" or "paper" (tracker_proc.trackers)
-    frames: int = 0
+    frames: int = 0  # the last frame tracked
+    tracked: int = 0  # frames tracked: fewer than frames where --realtime skipped some
+    # --realtime: frames that arrived while the tracker was busy, skipped, as (first, last)
+    # runs; the results and metrics are over every frame up to the last (none: None).
+    frames_skipped: int | None = None
+    skipped: list[list[int]] | None = None
     detections: int = 0
     empty_boxes: int = 0  # boxes with nothing left inside the image after clipping
     # det.txt rows left out when the sequence was loaded (motio.load_sequence): zero or negative
@@ -149,6 +158,9 @@ class SequenceRun:
         # The identities of a frame's patches are known once it is associated, after it was
         # sent: they go with the next frame sent (--hybrid-label-tracks).
         self._labels: tuple[int, list[int]] | None = None
+        self._incoming: Weights | None = None  # weights taken, to stage once nothing is
+        self._staged: StagedSwap | None = None
+        self._worker: ThreadPoolExecutor | None = None  # re-describes staged swaps
         if describer.reset():
             self.report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
         if link:
@@ -168,7 +180,7 @@ class SequenceRun:
     @property
     def fps(self) -> float:
         """Frames tracked per second so far."""
-        return self.report.frames / max(time.perf_counter() - self._start, 1e-9)
+        return self.report.tracked / max(time.perf_counter() - self._start, 1e-9)
 
     def step(self, frame: int, image: np.ndarray, dets: np.ndarray) -> Frame:
         """Track frame ``frame`` (1, 2, 3 ...): ``image`` RGB uint8, ``dets`` ``(N, 5)`` rows of
@@ -186,54 +198,107 @@ class SequenceRun:
         report.detections += len(dets)
         report.empty_boxes += len(dets) - len(kept)
         swapped = sent = False
-        if link:
+        # The learner builds its buffers from the tracker's descriptors where it takes them
+        # (the hybrid's share_descriptors), so those are computed before the frame goes.
+        share = link is not None and link.takes_descriptors
+        if link and not share:
             with watch("wire"):
                 sent = link.send_frame(frame, boxes, patches, self._labels)
+        if link:
             with watch("learner_wait"):  # deterministic: the ack of frame - lag
                 weights = link.weights_due(frame)
             if weights is not None:
-                swapped = self._swap(frame, weights)
+                if self._base_version is None:
+                    self._base_version = weights.version
+                link.hold(weights.version)
+                self._incoming = weights  # the newest taken; an older one not staged is moot
+            swapped = self._swaps(frame)
         with watch("describe"):
             descriptors = self.describer.describe(patches)
+        if share:
+            with watch("wire"):
+                sent = link.send_frame(frame, boxes, patches, self._labels,
+                                       (descriptors, self.describer.version))
         with watch("associate"):
             tracks = self.tracker.update(frame, boxes, descriptors, patches, scores)
         if link and tracks.labels is not None:
             self._labels = (frame, tracks.labels) if sent else None
         report.frames = frame
+        report.tracked += 1
         if self.sinks:
             with watch("sinks"):  # the online rows, and what flags ask for (drawing, plots)
                 view = FrameView(frame, image, boxes, tracks.ids, tracks.online, tracks.costs,
                                  self.fps, self.describer.version, self.steps)
                 for sink in self.sinks:
                     sink.on_frame(view)
+        if self._staged is not None:
+            self._staged.handover()  # what this frame added to the tracker's memory
         watch.lap(marked=swapped)
         return Frame(tracks, kept, swapped)
 
-    def _swap(self, frame: int, weights) -> bool:
-        """Put the learner's ``weights`` in use before ``frame`` and re-describe what the tracker
-        keeps; returns whether they differed from those in use."""
-        if self._base_version is None:
-            self._base_version = weights.version
-        watch = self.watch
-        with watch("swap"):  # the new weights in use: loaded into the spare, exchanged
-            swapped = self.describer.swap(weights.tensors, weights.version, weights.digest)
+    def _swaps(self, frame: int) -> bool:
+        """Before ``frame`` is described: put a staged swap that is due in use, then stage the
+        newest weights taken, or swap them in at once (``swap_spread`` 0); returns whether any
+        swap work was done (the frame is marked in ``frame_ms``)."""
+        spread, worked = self.tracker.swap_spread, False
+        staged = self._staged
+        if staged is not None and (frame >= staged.frame + spread if self.link.mode ==
+                                   "deterministic" else staged.ready()):
+            self._staged, worked = None, True
+            with self.watch("swap"):  # what the worker has left, then the models exchanged
+                changed = staged.commit()
+            self._in_use(frame, staged.weights, changed, staged=staged.frame)
+        if self._incoming is not None and self._staged is None:
+            weights, self._incoming, worked = self._incoming, None, True
+            if spread:
+                if self._worker is None:
+                    self._worker = ThreadPoolExecutor(1, thread_name_prefix="redescribe")
+                with self.watch("stage"):  # loaded into the spare model, handed to the worker
+                    self._staged = StagedSwap(self.describer, self.tracker, weights, frame,
+                                              self._worker)
+                if not self._staged.changed:  # the weights in use already
+                    self._staged = None
+                    self.link.applied(self.describer.version)
+            else:
+                with self.watch("swap"):  # the new weights in use: loaded into the spare, exchanged
+                    changed = self.describer.swap(weights.tensors, weights.version,
+                                                  weights.digest)
+                if changed:
+                    with self.watch("redescribe"):
+                        redescribe(self.tracker, self.describer.describe)
+                self._in_use(frame, weights, changed)
+        return worked
+
+    def _in_use(self, frame: int, weights, changed: bool, staged: int | None = None) -> None:
+        """The weights are in use from ``frame`` on: the link told, the swap recorded."""
         self.link.applied(self.describer.version)
-        if swapped:
-            self.report.swap_ms.append(round(1000 * watch.last, 3))
-            self.report.swaps.append({"frame": frame, "version": weights.version,
-                                      "digest": weights.digest})
-            with watch("redescribe"):
-                self.tracker.redescribe(self.describer.describe)
-            with watch("trim"):  # a swap's temporaries would fragment the heap
-                release_free_memory()
-        return swapped
+        if not changed:
+            return
+        self.report.swap_ms.append(round(1000 * self.watch.last, 3))
+        entry = {"frame": frame, "version": weights.version, "digest": weights.digest}
+        if staged is not None:
+            entry["staged"] = staged
+        self.report.swaps.append(entry)
+        with self.watch("trim"):  # a swap's temporaries would fragment the heap
+            release_free_memory()
+
+    def _let_go(self) -> None:
+        """The sequence is over: a swap still staged is never put in use, and the worker goes
+        once it has finished with the spare model."""
+        if self._staged is not None:
+            self._staged.abandon()
+            self._staged = None
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
 
     def stop_clock(self) -> None:
         """The tracker's own throughput and stage times, once the last frame is tracked (the
         learner's summary may take a moment more)."""
+        self._let_go()
         report = self.report
         report.seconds = time.perf_counter() - self._start
-        report.fps = report.frames / report.seconds if report.seconds > 0 else 0.0
+        report.fps = report.tracked / report.seconds if report.seconds > 0 else 0.0
         timing = self.watch.summary()
         report.stage_ms, report.frame_ms = timing["stage_ms"], timing["frame_ms"]
 
@@ -288,6 +353,7 @@ class SequenceRun:
     def keep_partial(self, out_dir: Path, exc: BaseException) -> None:
         """Keep what a failed or stopped run tracked: the rows in ``<name>.partial.txt`` (at
         once: no refinement that takes seconds of a stop's grace), the sinks closed."""
+        self._let_go()
         name = self.report.sequence
         partial = out_dir / f"{name}.partial.txt"
         write_results(partial, self.tracker.results(final=False))
@@ -296,18 +362,33 @@ class SequenceRun:
         self.close_sinks(None)
 
 
-def _frames(seq: Source, n_frames: int, progress: bool | None) -> Iterator[int] | tqdm:
+def _frames(seq: Source, n_frames: int, progress: bool | None, pace: Pace | None,
+            ) -> Iterator[int] | tqdm:
+    """The frame numbers to track, 1 to ``n_frames``, in order: every one, or those ``pace``
+    delivers (the newest arrived each time the tracker asks)."""
+    numbers = pace.frames(n_frames) if pace else itertools.islice(itertools.count(1), n_frames)
     # disable=None: a bar on a terminal, silence in logs and pipes.
-    return tqdm(itertools.islice(itertools.count(1), n_frames), desc=seq.name, unit="frame",
+    return tqdm(numbers, desc=seq.name, unit="frame",
                 total=n_frames if n_frames < sys.maxsize else None, leave=False,
                 disable=None if progress is None else not progress)
+
+
+def _read(seq: Source, frame: int, last: int) -> np.ndarray | None:
+    """Frame ``frame`` of ``seq``, or None once it has ended. A paced source skips frames; a
+    video decodes in order only, so the frames after ``last`` before it are decoded and let
+    go (as a camera's driver would)."""
+    if not seq.random_access:
+        for skipped in range(last + 1, frame):
+            if seq.read_frame(skipped) is None:
+                return None
+    return seq.read_frame(frame)
 
 
 def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
                    config: TrackerConfig | HybridConfig | None = None,
                    link: LearnerLink | None = None,
                    max_frames: int | None = None, progress: bool | None = None,
-                   sinks: Seq[Sink] = (),
+                   sinks: Seq[Sink] = (), realtime: bool = False,
                    ) -> SequenceReport:
     """Track ``seq`` from its first frame, writing ``out_dir/<name>.txt`` (and ``.metrics.json``
     when the sequence has ground truth, and ``.run.json``), and each frame's online rows to
@@ -321,7 +402,9 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
     (``seq.live``, a camera) also ends on Ctrl-C, with its results written as for any other end.
 
     ``sinks`` get every tracked frame (``on_frame(FrameView)``) and, once the files are written,
-    ``close(report)`` (``close(None)`` when the run failed).
+    ``close(report)`` (``close(None)`` when the run failed). ``realtime``: the frames are
+    delivered at the source's frame rate, those that arrive while the tracker is busy skipped
+    (:mod:`tracker_proc.sources.paced`; a live source is paced by its camera already).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     online = OnlineRows(out_dir / f"{seq.name}.online.txt")
@@ -332,11 +415,12 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     # A built-in detector (video, camera) is a stage of its own; a det.txt lookup is not timed.
     detect = (lambda: watch("detect")) if seq.detects else contextlib.nullcontext
+    pace = Pace(seq.info.frame_rate) if realtime and not seq.live else None
     try:
-        bar = _frames(seq, n_frames, progress)
+        bar = _frames(seq, n_frames, progress, pace)
         for frame in bar:
             with watch("decode"):
-                image = seq.read_frame(frame)
+                image = _read(seq, frame, report.frames)
             if image is None:  # the stream ended (a video's frame count is an estimate)
                 if not seq.live and frame <= seq.num_frames < sys.maxsize:
                     report.frames_expected = seq.num_frames  # a truncated file, most likely
@@ -358,6 +442,9 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
         run.keep_partial(out_dir, exc)
         raise
     run.stop_clock()
+    if pace is not None:
+        report.frames_skipped = pace.frames_skipped
+        report.skipped = [list(r) for r in pace.skipped]
     # The results before the wait for the learner's summary (up to --learner-timeout): a second
     # Ctrl-C, a SIGTERM or a kill during that wait must not cost what was tracked.
     try:
@@ -379,6 +466,8 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
             _warn(f"{seq.name}: could not score against {seq.gt_path}: {report.metrics_error}; "
                   f"run.json has no metrics")
         else:
+            if pace is not None:  # scored over every frame, the skipped ones too
+                report.metrics["frames_skipped"] = report.frames_skipped
             (out_dir / f"{seq.name}.metrics.json").write_text(
                 json.dumps(report.metrics, indent=2) + "\n")
     interrupted: BaseException | None = None

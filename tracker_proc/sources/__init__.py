@@ -40,6 +40,7 @@ class Source(Protocol):
     gt_path, gt : ground truth in MOT format and its rows, if any
     live : a camera: Ctrl-C ends it as the end of a file would
     detects : a built-in detector runs on its frames (timed as a stage of its own)
+    random_access : frames may be read in any order (a folder; a video reads in order only)
     skipped, notes : detection rows left out when it was opened, by reason, and its warnings
     """
 
@@ -51,6 +52,7 @@ class Source(Protocol):
     gt: np.ndarray | None
     live: bool
     detects: bool
+    random_access: bool
     skipped: dict[str, int]
     notes: list[str]
 

@@ -56,6 +56,7 @@ class Sequence:
     _size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) of frame 1
     live = False  # a folder ends at its last image
     detects = False  # its detections are read, not computed
+    random_access = True
 
     @property
     def name(self) -> str:

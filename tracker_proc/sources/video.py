@@ -44,7 +44,10 @@ class VideoSequence:
     ----------
     live : True for a camera: its length is unknown, and Ctrl-C ends it like the end of a file
     detects : True when a detector runs (its time is a stage of its own)
+    random_access : False: decoded in order only
     """
+
+    random_access = False
 
     def __init__(self, source: str | int, detections: dict[int, np.ndarray] | None = None,
                  detector: Detector | None = None, gt_path: Path | None = None,

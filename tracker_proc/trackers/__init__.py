@@ -17,7 +17,7 @@ confirmed yet has id 0 and is never reported.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -65,8 +65,8 @@ def frame_tracks(n: int, rows: list[tuple[np.ndarray, int, int]], ids: list[int]
 
 
 class OnlineTracker(Protocol):
-    """What the loop needs of a tracker: associate a frame, redo what a weight swap makes
-    stale, and give the end-of-sequence results."""
+    """What the loop needs of a tracker: associate a frame, say what a weight swap makes stale
+    and take it back re-described, and give the end-of-sequence results."""
 
     def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
                patches: np.ndarray, scores: np.ndarray | None = None) -> FrameTracks:
@@ -75,9 +75,15 @@ class OnlineTracker(Protocol):
         ``[0, 1]`` for none)."""
         ...
 
-    def redescribe(self, describe: Callable[[np.ndarray], np.ndarray]) -> None:
-        """After a weight swap: recompute with ``describe`` every descriptor the tracker keeps,
-        so that tracks and detections are compared in one descriptor space."""
+    def kept(self, after: int = 0) -> tuple[list[int], list[np.ndarray]]:
+        """The keys and patches of every descriptor the tracker keeps to compare detections
+        with, those of keys above ``after`` only: what a weight swap makes stale. Keys grow
+        with every patch kept, so ``after`` the largest key seen names what came since."""
+        ...
+
+    def refresh(self, descriptors: Mapping[int, np.ndarray]) -> None:
+        """Put descriptors under new weights in place, by key (a kept one not given stays as
+        it is), so that tracks and detections are compared in one descriptor space."""
         ...
 
     def results(self, final: bool = True) -> list[Row]:
@@ -85,10 +91,28 @@ class OnlineTracker(Protocol):
         wanted at once (a stop), so without refinements that take seconds."""
         ...
 
+    #: Frames a weight swap may be spread over (:mod:`tracker_proc.swap`); 0: at once.
+    swap_spread: int
+
     @property
     def smoothing_noise(self) -> dict | None:
         """How the last :meth:`results` were smoothed (``run.json``), or None if not."""
         ...
+
+
+def redescribe(tracker: OnlineTracker, describe: Callable[[np.ndarray], np.ndarray]) -> None:
+    """Re-describe everything ``tracker`` keeps with ``describe``, in one call (after a weight
+    swap, before the next frame is associated)."""
+    keys, patches = tracker.kept()
+    if keys:
+        tracker.refresh(dict(zip(keys, describe(np.stack(patches)), strict=True)))
+
+
+def shares_descriptors(config: TrackerConfig | HybridConfig | None) -> bool:
+    """Whether a tracker of this config offers the learner its own descriptors with each frame
+    (the hybrid's ``share_descriptors``); the paper's never does: its learner describes every
+    frame itself, as the paper's does."""
+    return isinstance(config, HybridConfig) and config.share_descriptors
 
 
 def make_tracker(config: TrackerConfig | HybridConfig | None, frame_rate: float,

@@ -18,9 +18,10 @@ class AppearanceMemory:
     """The last ``size`` patches of a track and their descriptors.
 
     The track's template is the normalised mean of the remembered descriptors: one occluded or
-    badly cropped patch moves it by a ``1/size`` share only. Patches are kept so that
-    :meth:`redescribe` can recompute every descriptor after a weight swap, and template and
-    detections are always compared in one descriptor space.
+    badly cropped patch moves it by a ``1/size`` share only. Patches are kept, each under a key
+    its tracker gives it, so that every descriptor can be recomputed after a weight swap
+    (:meth:`set_descriptors`), and template and detections are always compared in one
+    descriptor space.
 
     Parameters
     ----------
@@ -32,6 +33,7 @@ class AppearanceMemory:
         if size < 1:
             raise ValueError(f"appearance memory size must be >= 1, got {size}")
         self.patches: deque[np.ndarray] = deque(maxlen=size)
+        self.keys: deque[int] = deque(maxlen=size)  # one per patch, oldest first
         self.clear()
 
     def __len__(self) -> int:
@@ -41,18 +43,25 @@ class AppearanceMemory:
         """Back to empty, as made: let go of the patches (each a view that holds its whole
         frame's patches) and the descriptors, e.g. when the track ends."""
         self.patches.clear()
+        self.keys.clear()
         self._rows = np.zeros((0, 0), dtype=np.float32)  # (size, D) ring of unit descriptors
         self._next = 0  # the ring row the next descriptor goes to
         self.template = np.zeros(0, dtype=np.float32)
 
-    def add(self, patch: np.ndarray, descriptor: np.ndarray) -> None:
+    def add(self, patch: np.ndarray, descriptor: np.ndarray, key: int = 0) -> None:
         d = unit(np.asarray(descriptor, dtype=np.float32))
         if not self._rows.size:
             self._rows = np.zeros((self.patches.maxlen, len(d)), dtype=np.float32)
         self.patches.append(patch)
+        self.keys.append(key)
         self._rows[self._next] = d
         self._next = (self._next + 1) % len(self._rows)
         self._refresh()
+
+    def descriptors(self) -> np.ndarray:
+        """The remembered descriptors, oldest first (unit rows)."""
+        n = len(self.patches)
+        return np.roll(self._rows, -self._next, axis=0)[-n:] if n else self._rows[:0]
 
     def set_descriptors(self, descriptors: np.ndarray) -> None:
         """Replace every remembered descriptor (oldest first), e.g. after a weight swap."""

@@ -27,7 +27,8 @@ the confirmed tracks matched in the frame, with the Kalman filter's box after th
 from __future__ import annotations
 
 import bisect
-from collections.abc import Callable
+import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -146,11 +147,13 @@ class HybridTracker:
                                        c.reference_fps / frame_rate)
         self.gate = AdaptiveGate(k=c.gate_k, window=c.gate_window, prior=c.gate_prior)
         self.max_lost = max(1, round(c.max_lost_s * frame_rate))
+        self.swap_spread = c.swap_spread
         self.live: list[HybridTrack] = []
         self.ended: list[HybridTrack] = []
         # The model the last results() smoothed with (None: not smoothed).
         self.report_motion: ConstantVelocity | None = None
         self._next_id = 1
+        self._keys = itertools.count(1)  # of remembered patches (kept)
         self._done = 0  # the last frame update() finished: an interrupted one is not reported
 
     # -- one frame ---------------------------------------------------------------------------
@@ -167,7 +170,9 @@ class HybridTracker:
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         n = len(boxes)
         scores = np.full(n, -1.0) if scores is None else np.asarray(scores, dtype=np.float64)
-        self._predict(frame)
+        # Frames skipped since the last update (a paced source) are coasted through.
+        elapsed = max(1, frame - self._done)
+        self._predict(elapsed)
         pairs = self._pairs(boxes, descriptors)
         confident, weak = split_by_score(scores, c.high_score, c.low_score)
         weak_set = set(weak.tolist())
@@ -198,7 +203,7 @@ class HybridTracker:
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
             if i not in matched:
-                track.misses += 1
+                track.misses += elapsed
                 if track.state == TENTATIVE or track.misses > self.max_lost:
                     self._end(track)
                     continue
@@ -232,11 +237,13 @@ class HybridTracker:
             track.memory.clear()
             self.ended.append(track)
 
-    def _predict(self, frame: int) -> None:
+    def _predict(self, steps: int) -> None:
+        """Every live track's motion state ``steps`` frames on."""
         if not self.live:
             return
-        mean, cov = self.motion.predict(np.stack([t.mean for t in self.live]),
-                                        np.stack([t.cov for t in self.live]))
+        mean, cov = np.stack([t.mean for t in self.live]), np.stack([t.cov for t in self.live])
+        for _ in range(steps):
+            mean, cov = self.motion.predict(mean, cov)
         for t, m, p in zip(self.live, mean, cov, strict=True):
             t.mean, t.cov = m, p
 
@@ -295,7 +302,7 @@ class HybridTracker:
         :meth:`_start`): the patch remembered, the frame and box recorded, and a track confirmed
         by it given the next id."""
         if remember or not len(track.memory):
-            track.memory.add(patch, descriptor)
+            track.memory.add(patch, descriptor, next(self._keys))
         track.hits += 1
         track.misses = 0
         track.frames.append(frame)
@@ -306,17 +313,26 @@ class HybridTracker:
 
     # -- weights, results --------------------------------------------------------------------
 
-    def redescribe(self, describe: Callable[[np.ndarray], np.ndarray]) -> None:
-        """Recompute every remembered descriptor with the new weights (after a swap), in one
-        call, so that templates and detections share one descriptor space."""
-        if not self.live:
-            return
-        sizes = [len(t.memory) for t in self.live]
-        fresh = describe(np.stack([p for t in self.live for p in t.memory.patches]))
-        start = 0
-        for track, size in zip(self.live, sizes, strict=True):
-            track.memory.set_descriptors(fresh[start:start + size])
-            start += size
+    def kept(self, after: int = 0) -> tuple[list[int], list[np.ndarray]]:
+        """Every remembered patch of the live tracks, in track then memory order: a weight swap
+        re-describes them all (every template averages them)."""
+        keys: list[int] = []
+        patches: list[np.ndarray] = []
+        for track in self.live:
+            for key, patch in zip(track.memory.keys, track.memory.patches, strict=True):
+                if key > after:
+                    keys.append(key)
+                    patches.append(patch)
+        return keys, patches
+
+    def refresh(self, descriptors: Mapping[int, np.ndarray]) -> None:
+        """The live tracks' remembered descriptors replaced by key, their templates with them."""
+        for track in self.live:
+            memory = track.memory
+            if any(k in descriptors for k in memory.keys):
+                old = memory.descriptors()
+                memory.set_descriptors(np.stack([descriptors.get(k, old[i])
+                                                 for i, k in enumerate(memory.keys)]))
 
     def tracks(self) -> list[HybridTrack]:
         """Every confirmed track so far, ended and live, in id order (each once, even when an

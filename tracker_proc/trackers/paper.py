@@ -9,7 +9,8 @@ confirmed, and takes its id, at its ``min_length``-th patch.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +31,8 @@ class PaperTrack:
         Descriptor of the most recent patch: what new detections are compared with.
     patch : (S, S, 3) uint8
         The most recent patch, kept so the descriptor can be recomputed after a weight swap.
+    key : int
+        Its tracker's key for that patch and descriptor (:meth:`PaperTracker.kept`).
     track_id : int
         Its id once confirmed (``min_length`` patches), unique within a sequence; 0 before.
     frames, boxes : list
@@ -40,6 +43,7 @@ class PaperTrack:
 
     descriptor: np.ndarray
     patch: np.ndarray
+    key: int = 0
     track_id: int = 0
     frames: list[int] = field(default_factory=list)
     boxes: list[np.ndarray] = field(default_factory=list)
@@ -55,11 +59,11 @@ class PaperTrack:
         self.patch = self.patch[:0].copy()
         self.descriptor = self.descriptor[:0].copy()
 
-    def add(self, frame: int, box: np.ndarray, descriptor: np.ndarray, patch: np.ndarray) -> None:
+    def add(self, frame: int, box: np.ndarray, descriptor: np.ndarray, patch: np.ndarray,
+            key: int) -> None:
         self.frames.append(frame)
         self.boxes.append(np.asarray(box[:4], dtype=np.float64))
-        self.descriptor = descriptor
-        self.patch = patch
+        self.descriptor, self.patch, self.key = descriptor, patch, key
         self.misses = 0
 
 
@@ -73,12 +77,14 @@ class PaperTracker:
     """
 
     smoothing_noise = None  # its results are the detections' own boxes
+    swap_spread = 0  # the paper's rule: re-described at once (one patch a track)
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
         self.live: list[PaperTrack] = []
         self.ended: list[PaperTrack] = []
         self._next_id = 1
+        self._keys = itertools.count(1)
 
     def update(self, frame: int, boxes: np.ndarray, descriptors: np.ndarray,
                patches: np.ndarray, scores: np.ndarray | None = None) -> FrameTracks:
@@ -104,7 +110,7 @@ class PaperTracker:
         ids = [0] * len(boxes)
         online = []
         for track, d in sorted(joined, key=lambda j: j[1]):
-            track.add(frame, boxes[d], descriptors[d], patches[d])
+            track.add(frame, boxes[d], descriptors[d], patches[d], next(self._keys))
             if not track.track_id and len(track) >= self.config.min_length:
                 track.track_id, self._next_id = self._next_id, self._next_id + 1
             if track.track_id:
@@ -113,13 +119,16 @@ class PaperTracker:
         self.live = survivors
         return frame_tracks(len(boxes), online, ids, [cost[t, d] for t, d in matches])
 
-    def redescribe(self, describe: Callable[[np.ndarray], np.ndarray]) -> None:
-        """Recompute every live track's descriptor from its last patch (after a weight swap), so
-        that new detections and tracks are compared in the same descriptor space."""
-        if self.live:
-            fresh = describe(np.stack([t.patch for t in self.live]))
-            for track, d in zip(self.live, fresh, strict=True):
-                track.descriptor = d
+    def kept(self, after: int = 0) -> tuple[list[int], list[np.ndarray]]:
+        """Each live track's last patch, what it is compared with, in track order."""
+        live = [t for t in self.live if t.key > after]
+        return [t.key for t in live], [t.patch for t in live]
+
+    def refresh(self, descriptors: Mapping[int, np.ndarray]) -> None:
+        """Each live track's descriptor replaced (after a weight swap, the paper's rule)."""
+        for track in self.live:
+            if track.key in descriptors:
+                track.descriptor = descriptors[track.key]
 
     def tracks(self) -> list[PaperTrack]:
         """Every confirmed track so far, ended and live, in id order."""

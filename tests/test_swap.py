@@ -1,0 +1,82 @@
+"""Weight swaps off the frame's path (tracker_proc.swap): what the tracker keeps is handed to a
+worker in fixed batches, re-described under the staged weights, and put in place with them, all
+at once, when the swap is committed."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from shared import protocol as P
+from shared.config import HybridConfig
+from tracker_proc.swap import StagedSwap
+from tracker_proc.trackers.hybrid import HybridTracker
+
+DIM = 8
+
+
+class FakeDescriber:
+    """Stages "weights" that describe every patch as unit vector ``k``; the worker's calls are
+    held until ``release`` is set."""
+
+    def __init__(self) -> None:
+        self.active_k, self.staged_k = 0, None
+        self.release = threading.Event()
+        self.calls: list[int] = []
+
+    def stage(self, tensors, version, digest) -> bool:
+        self.staged_k = int(tensors["k"])
+        return self.staged_k != self.active_k
+
+    def describe_staged(self, patches: np.ndarray) -> np.ndarray:
+        self.release.wait(10)
+        self.calls.append(len(patches))
+        return np.tile(np.eye(DIM, dtype=np.float32)[self.staged_k], (len(patches), 1))
+
+    def commit(self) -> None:
+        self.active_k, self.staged_k = self.staged_k, None
+
+
+def weights(k: int) -> P.Weights:
+    return P.Weights(model="alexnet3", version=k, digest=str(k), tensors={"k": np.array(k)})
+
+
+def frame(tr: HybridTracker, f: int, n: int = 2) -> None:
+    boxes = np.array([[100.0 + 200 * i, 50, 20, 40] for i in range(n)])
+    desc = np.eye(DIM, dtype=np.float32)[:n]
+    tr.update(f, boxes, desc, np.zeros((n, 2, 2, 3), np.uint8))
+
+
+def test_a_staged_swap_redescribes_everything_kept_then_and_since():
+    from concurrent.futures import ThreadPoolExecutor
+
+    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
+    for f in range(1, 4):
+        frame(tr, f)
+    describer = FakeDescriber()
+    with ThreadPoolExecutor(1) as worker:
+        staged = StagedSwap(describer, tr, weights(5), 4, worker)
+        assert staged.changed and not staged.ready()  # the worker is held
+        frame(tr, 4)  # the old weights stay in use meanwhile
+        staged.handover()  # this frame's two new patches
+        assert describer.active_k == 0
+        describer.release.set()
+        assert staged.commit()
+    assert describer.calls == [6, 2]  # what was kept at the stage, then each frame's new ones
+    assert describer.active_k == 5
+    for track in tr.live:  # every remembered descriptor is the new weights'
+        np.testing.assert_array_equal(track.memory.descriptors(),
+                                      np.tile(np.eye(DIM)[5], (len(track.memory), 1)))
+
+
+def test_weights_already_in_use_stage_nothing():
+    from concurrent.futures import ThreadPoolExecutor
+
+    tr = HybridTracker(HybridConfig(), frame_rate=10)
+    frame(tr, 1)
+    describer = FakeDescriber()
+    with ThreadPoolExecutor(1) as worker:
+        staged = StagedSwap(describer, tr, weights(0), 2, worker)
+        assert not staged.changed and staged.ready() and not staged.commit()
+    assert describer.calls == []
