@@ -3,15 +3,22 @@
     .venv/bin/python benchmarks/speed.py [--seq DIR] [--repeats 3] [--max-frames N]
                                          [--json FILE] [--no-quality]
 
-The paper's tracker (``--tracker paper``). Default sequence: ``../shared/data/PETS09-S2L1``,
-or a generated one when that is absent. Runs, interleaved and repeated (this machine's speed
-drifts by up to 30% from minute to minute, so only medians of interleaved runs compare):
+``--tracker hybrid`` (the default) or ``paper``. Default sequence:
+``../shared/data/PETS09-S2L1``, or a generated one when that is absent. Runs, interleaved and
+repeated (this machine's speed drifts by up to 30% from minute to minute, so only medians of
+interleaved runs compare):
 
-- ``sequential``: the baseline, one process doing the same work in a plain loop (read, crop,
-  describe, associate, learn from the frame with the same descriptors, swap in the newest
-  weights), with every core;
 - ``no-learning``, ``deterministic``, ``async``: ``launch.py`` in those modes;
-- ``async-stopped``: async mode with the learner SIGSTOPped once connected.
+- ``async-realtime``: async with ``--realtime``, the sequence delivered at its own frame rate
+  (frames that arrive while the tracker is busy skipped);
+- the paper's tracker only: ``sequential``, the baseline, one process doing the same work in a
+  plain loop (read, crop, describe, associate, learn from the frame with the same descriptors,
+  swap in the newest weights), with every core; ``async-stopped``, async mode with the learner
+  SIGSTOPped once connected.
+
+Each row prints frames/s, the frames' own time (waits for the learner left out) at p50, p90 and
+p99, the frames with swap work (staging or putting weights in use) against the others at p50,
+and MOTA and IDF1.
 
 Then, once: the CNN's patches/s and the time of one optimisation step, in float32 and in the
 precision ``auto`` picks, on one thread and on every core, and from them the most two processes
@@ -38,7 +45,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "PETS09-S2L1"
 _LEARNER_STOPPED = re.compile(r"stopped: version \d+, (\d+) batches")
-MODES = ("sequential", "no-learning", "deterministic", "async", "async-stopped")
+MODES = ("sequential", "no-learning", "deterministic", "async", "async-realtime",
+         "async-stopped")
+DEFAULT_MODES = {"hybrid": ("no-learning", "async", "async-realtime", "deterministic"),
+                 "paper": ("sequential", "no-learning", "deterministic", "async",
+                           "async-stopped")}
 _LEARNER_LINE = re.compile(r"(\d+) batches, .*describe ([\d.]+) ms/frame, train (\d+) ms/step "
                            r"\(([\d.]+) s busy\)")
 
@@ -177,9 +188,10 @@ def _summary(out: Path, name: str, log: str = "") -> dict:
     return rep
 
 
-def run_launch(seq: Path, out: Path, frames: list[str], *flags: str) -> dict:
+def run_launch(seq: Path, out: Path, frames: list[str], *flags: str,
+               tracker: str = "paper") -> dict:
     proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--seq", str(seq), "--out",
-                           str(out), "--tracker", "paper", *frames, *flags], env=env(),
+                           str(out), "--tracker", tracker, *frames, *flags], env=env(),
                           capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"launch.py {' '.join(flags)} failed:\n{proc.stderr[-2000:]}")
@@ -207,15 +219,17 @@ def run_async_stopped(seq: Path, out: Path, frames: list[str]) -> dict:
     return _summary(out, seq.name)
 
 
-def run_mode(mode: str, seq: Path, out: Path, max_frames: int | None) -> dict:
+def run_mode(mode: str, seq: Path, out: Path, max_frames: int | None,
+             tracker: str = "paper") -> dict:
     frames = ["--max-frames", str(max_frames)] if max_frames else []
     if mode == "sequential":
         return _worker("sequential", str(seq), str(max_frames or 0), "auto")
     if mode == "async-stopped":
         return run_async_stopped(seq, out, frames)
     flags = {"no-learning": ["--no-learning"], "deterministic": [],
-             "async": ["--mode", "async"]}[mode]
-    return run_launch(seq, out, frames, *flags)
+             "async": ["--mode", "async"],
+             "async-realtime": ["--mode", "async", "--realtime"]}[mode]
+    return run_launch(seq, out, frames, *flags, tracker=tracker)
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,7 +278,10 @@ def _row(mode: str, reps: list[dict]) -> str:
     kb = last.get("wire_bytes", 0) / max(last.get("frames", 1), 1) / 1024
     m = last.get("metrics") or {}
     frame = last.get("frame_ms", {})
-    cells = [mode, f"{_median(fps):.1f} ({min(fps):.1f}–{max(fps):.1f})"]
+    skipped = last.get("frames_skipped")
+    cells = [mode, f"{_median(fps):.1f} ({min(fps):.1f}–{max(fps):.1f})"
+             + (f", {skipped} skipped" if skipped is not None else "")]
+    cells += [f"{frame[q]:.0f}" if q in frame else "–" for q in ("p50", "p90", "p99")]
     cells += [f"{st[s]:.1f}" if s in st else "–" for s in STAGES]
     steps = last.get("steps", learner.get("batches", last.get("learner_steps")))
     cells += ["–" if steps is None else str(steps),
@@ -278,18 +295,47 @@ def _row(mode: str, reps: list[dict]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "swap",
+STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "stage", "swap",
           "redescribe")
 
 
 def table(runs: dict[str, list[dict]]) -> str:
-    """One row per mode: medians of frames/s, the last run's stage milliseconds per frame."""
-    head = ["mode", "frames/s median (min–max)", *(f"{s} ms" for s in STAGES), "learner steps",
+    """One row per mode: medians of frames/s, the last run's frame-time percentiles and stage
+    milliseconds per frame."""
+    head = ["mode", "frames/s median (min–max)", "frame ms p50", "p90", "p99",
+            *(f"{s} ms" for s in STAGES), "learner steps",
             "triplet backlog", "swap ms p50 / p99", "taken in → in use ms p99",
             "frame's own ms p50, swap / other", "kB/frame sent",
             "MOTA", "IDF1"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     return "\n".join(lines + [_row(mode, reps) for mode, reps in runs.items()])
+
+
+def targets(runs: dict[str, list[dict]]) -> None:
+    """Issue 19's figures, from the medians and the last runs: frame-time p99 / p50 and swap
+    frames / other frames with learning, deterministic / no-learning frames/s, and the frames
+    --realtime skipped with its IDF1 gain against the deterministic run's."""
+    for mode in ("deterministic", "async", "async-realtime"):
+        rep = (runs.get(mode) or [None])[-1]
+        if not rep:
+            continue
+        f = rep.get("frame_ms", {})
+        parts = [f"p99 / p50 {f['p99'] / f['p50']:.2f}x" if f.get("p50") else ""]
+        if f.get("marked_p50") and f.get("unmarked_p50"):
+            parts.append(f"swap frames / others (p50) {f['marked_p50'] / f['unmarked_p50']:.2f}x")
+        print(f"{mode}: " + ", ".join(p for p in parts if p))
+    if runs.get("deterministic") and runs.get("no-learning"):
+        ratio = _median([r["fps"] for r in runs["deterministic"]]) / _median(
+            [r["fps"] for r in runs["no-learning"]])
+        print(f"deterministic / no-learning frames/s: {ratio:.2f}x")
+    rt, det, nl = (runs.get(m, [None])[-1] for m in ("async-realtime", "deterministic",
+                                                      "no-learning"))
+    if rt and det and nl and all(r.get("metrics") for r in (rt, det, nl)):
+        gain = det["metrics"]["IDF1"] - nl["metrics"]["IDF1"]
+        got = rt["metrics"]["IDF1"] - nl["metrics"]["IDF1"]
+        print(f"async --realtime: {rt.get('frames_skipped')} frames skipped; IDF1 gain over no "
+              f"learning {got:+.1f} against deterministic {gain:+.1f}"
+              + (f" ({got / gain:.0%})" if gain else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -299,7 +345,10 @@ def main(argv: list[str] | None = None) -> int:
                         "generated one)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-frames", type=int, default=None)
-    p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    p.add_argument("--tracker", choices=sorted(DEFAULT_MODES), default="hybrid")
+    p.add_argument("--modes", nargs="+", choices=MODES, default=None,
+                   help="default: " + "; ".join(f"{t}: {' '.join(m)}"
+                                                for t, m in DEFAULT_MODES.items()))
     p.add_argument("--no-quality", action="store_true",
                    help="skip the exact float32 runs the default path's quality is compared with")
     p.add_argument("--json", type=Path, help="write every figure here")
@@ -325,12 +374,16 @@ def main(argv: list[str] | None = None) -> int:
     precision, why = resolve_precision("auto", "cpu")
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores, bf16 units: "
           f"{', '.join(cpu_bf16_units()) or 'none'}; default path: {precision} ({why})")
-    print(f"sequence: {seq}, {args.repeats} interleaved repeats of {', '.join(args.modes)}")
-    runs: dict[str, list[dict]] = {m: [] for m in args.modes}
+    modes = args.modes or list(DEFAULT_MODES[args.tracker])
+    if args.tracker != "paper" and {"sequential", "async-stopped"} & set(modes):
+        p.error("sequential and async-stopped are the paper tracker's baselines")
+    print(f"sequence: {seq}, the {args.tracker} tracker, {args.repeats} interleaved repeats of "
+          f"{', '.join(modes)}")
+    runs: dict[str, list[dict]] = {m: [] for m in modes}
     for r in range(args.repeats):
-        for mode in args.modes:
+        for mode in modes:
             t0 = time.perf_counter()
-            rep = run_mode(mode, seq, args.out / mode, args.max_frames)
+            rep = run_mode(mode, seq, args.out / mode, args.max_frames, args.tracker)
             runs[mode].append(rep)
             print(f"  round {r + 1} {mode}: {rep['fps']:.2f} frames/s "
                   f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
@@ -341,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
         frames = ["--max-frames", str(args.max_frames)] if args.max_frames else []
         for mode, flags in (("no-learning", ["--no-learning"]), ("deterministic", [])):
             rep = run_launch(seq, args.out / f"{mode}-fp32", frames, *flags, "--precision",
-                             "fp32")
+                             "fp32", tracker=args.tracker)
             quality[mode] = rep
             runs[f"{mode} (fp32, once)"] = [rep]
 
@@ -353,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     for (name, _), c in cnn.items():
         print(f"| {name} | {c['threads']} | {c['patches_per_s']:.0f} | {c['step_s']:.2f} |")
     print()
+    targets(runs)
     det = runs.get("deterministic")
     if det:
         t = det[-1].get("learner_timing")
