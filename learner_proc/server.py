@@ -35,9 +35,13 @@ from shared.weights import save_weights
 MAX_STREAMS = 64
 MAX_ERROR_CHARS = 1000  # an error reply never echoes a peer's huge value back in full
 PROGRESS_EVERY = 1000  # frames of a stream between two progress lines in the log
-# Connections closed under a session, remembered so that messages already queued from them are
-# dropped quietly instead of refused one by one (routing ids are never reused by a socket).
+# Connections whose session was released, remembered so that a message still arriving from one
+# is dropped quietly (counted as late) instead of refused (routing ids are never reused).
 MAX_GONE = 1024
+# A connection that closed keeps its session until what it had queued is handled: until the
+# socket has nothing to read, or until the other connections' messages went past it for this
+# many rounds without one of its own (the ROUTER reads its connections in turn: fair queuing).
+DRAIN_ROUNDS = 3
 # Weights pushed to a stream that has sent nothing since (PROTOCOL.md §6). A stream's own frame
 # causes at most one push before its ack (and a reset one), so only weights that other streams
 # trained while this one is silent (stalled, SIGSTOPped) are held back beyond it: without a
@@ -78,6 +82,14 @@ class Session:
     skip_mark: int = 0  # learner.skipped where the current sequence began
     fd: int | None = None  # the connection's file descriptor: its monitor events name it
     pushes: int = 0  # weights pushed since its last message (MAX_UNANSWERED_PUSHES)
+
+
+@dataclass
+class _Drain:
+    """A session whose connection closed, while what it had queued is still being read."""
+
+    passed: int = 0  # messages of other connections read since its last one
+    others: set[bytes] = field(default_factory=set)  # the connections they came from
 
 
 class LearnerServer:
@@ -130,12 +142,14 @@ class LearnerServer:
         self.sessions: dict[bytes, Session] = {}
         self.errors = 0
         self.dropped_sends = 0
-        self.late_messages = 0  # queued by a connection that had closed when they were read
+        self.late_messages = 0  # from a connection whose session had ended: dropped
+        self.after_close = 0  # read from a closed connection before its session ended: handled
         self.withheld_pushes = 0  # not sent to a stream silent for MAX_UNANSWERED_PUSHES
         self.write_failures: dict[str, int] = {}  # checkpoints, trace: failed writes (_write)
         # Most sessions, selective buffers of one stream, and triplets waiting for a batch seen.
         self.high_water = {"sessions": 0, "buffers": 0, "pending_triplets": 0}
         self._gone: OrderedDict[bytes, None] = OrderedDict()
+        self._draining: dict[bytes, _Drain] = {}  # sessions whose connection closed
         self._stop = False
         # Whether the session that ended last ended by bye: only then does ``once`` exit. A
         # session released by its connection closing or by silence may be a tracker about to
@@ -158,21 +172,16 @@ class LearnerServer:
                 signal.signal(sig, self.stop)
         self.log(f"serving {self.learner.arch} on {self.endpoint}")
         # A connection that closes (its tracker exited, was killed, or its connection broke)
-        # ends its session at once, not after the silence timeout: see _peer_events.
+        # ends its session once what it had queued is handled, not after the silence timeout:
+        # see _peer_events.
         self._monitor = self.sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         poller = zmq.Poller()
         poller.register(self.sock, zmq.POLLIN)
         poller.register(self._monitor, zmq.POLLIN)
         next_expiry = time.monotonic() + 1.0
         while not self._stop:
-            if poller.poll(200):
-                self._peer_events()  # first, so that a reused fd is never taken for its old peer
-                if self.sock.poll(0):
-                    parts = self.sock.recv_multipart(copy=False)
-                    identity = parts[0].bytes
-                    self.handle(identity, parts[1:])
-                    if identity in self.sessions and self.sessions[identity].fd is None:
-                        self.sessions[identity].fd = _source_fd(parts[0])
+            poller.poll(200)
+            self._serve_one()
             # On a timer, not only when idle: a busy learner must still drop silent streams.
             if time.monotonic() >= next_expiry:
                 self._expire_silent()
@@ -184,37 +193,93 @@ class LearnerServer:
         self.sock.close(0)
         self.log(f"stopped: version {self.learner.version}, {self.learner.batches} batches, "
                  f"{self.errors} refused messages, {self.dropped_sends} sends dropped, "
-                 f"{self.late_messages} late messages dropped, {self.withheld_pushes} "
+                 f"{self.late_messages} late messages dropped (after their session ended), "
+                 f"{self.after_close} handled after their connection closed, "
+                 f"{self.withheld_pushes} "
                  "weights pushes withheld from silent streams; high water: "
                  + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in self.high_water.items())
                  + "".join(f"; {n} failed writes of {what}"
                            for what, n in self.write_failures.items()))
 
+    def _serve_one(self) -> None:
+        """Take in connection events, then handle the next message queued, if any.
+
+        A message a connection sent before it closed is still queued on the socket when its
+        close event comes (libzmq passes a connection's messages on before its end), so a close
+        only marks its session (:meth:`_closed`); the session ends by the bye among them, or
+        once none of them is left (:meth:`_note_read`, :meth:`_release_drained`).
+        """
+        self._peer_events()  # first, so that a reused fd is never taken for its old peer
+        if not self.sock.poll(0):
+            self._release_drained()
+            return
+        parts = self.sock.recv_multipart(copy=False)
+        identity = parts[0].bytes
+        self._note_read(identity)
+        self.handle(identity, parts[1:])
+        if identity in self.sessions and self.sessions[identity].fd is None:
+            self.sessions[identity].fd = _source_fd(parts[0])
+
     def _peer_events(self) -> None:
-        """Release the session of every connection that closed.
+        """Mark the session of every connection that closed (:meth:`_closed`).
 
         libzmq's monitor names a connection by its file descriptor, which each message's
         ``SRCFD`` property also gives (recorded on the session's first message). A tracker
         that is killed or exits closes its connections at once, so its session and buffers go
-        within one poll. A tracker that stalls, or whose host vanishes, keeps its connection
-        open: the silence timeout (``stream_timeout``) releases it. ZMTP heartbeats on this
-        socket would catch those too, but libzmq stops reading a connection whose queue is full
-        (an async tracker ahead of a busy learner), so its heartbeats go unanswered and a
-        healthy tracker would be cut off with its queued frames.
+        as soon as what it had queued is handled. A tracker that stalls, or whose host
+        vanishes, keeps its connection open: the silence timeout (``stream_timeout``) releases
+        it. ZMTP heartbeats on this socket would catch those too, but libzmq stops reading a
+        connection whose queue is full (an async tracker ahead of a busy learner), so its
+        heartbeats go unanswered and a healthy tracker would be cut off with its queued frames.
         """
         while self._monitor.poll(0):
             event = recv_monitor_message(self._monitor)
             fd = int(event["value"])
-            for ident in [i for i, s in self.sessions.items() if s.fd == fd]:
+            for ident in [i for i, s in self.sessions.items()
+                          if s.fd == fd and i not in self._draining]:
                 # ACCEPTED on a session's fd: the fd was reused, so its connection closed too.
-                self.log(f"stream {self.sessions[ident].hello.stream!r}: its connection "
-                         "closed (the tracker exited or its connection broke)")
+                self._closed(ident)
+
+    def _closed(self, identity: bytes) -> None:
+        """The connection of ``identity`` closed: its session ends once the messages it had
+        queued are handled, in order with everyone else's."""
+        s = self.sessions.get(identity)
+        if s is None or identity in self._draining:
+            return
+        self._draining[identity] = _Drain()
+        self.log(f"stream {s.hello.stream!r}: its connection closed (the tracker exited or its "
+                 "connection broke); what it sent before is handled first")
+
+    def _note_read(self, identity: bytes) -> None:
+        """Count a message from ``identity`` for every closed connection's session.
+
+        The ROUTER reads its connections in turn, so a closed connection with messages left is
+        read within two rounds of the others: one that more than ``DRAIN_ROUNDS`` rounds went
+        past has none left, and its session is released even while other streams keep the
+        socket busy.
+        """
+        for ident, drain in list(self._draining.items()):
+            if ident == identity:
+                drain.passed, drain.others = 0, set()
+                self.after_close += 1
+                continue
+            drain.passed += 1
+            drain.others.add(identity)
+            if drain.passed > DRAIN_ROUNDS * len(drain.others):
                 self._release(ident)
 
+    def _release_drained(self) -> None:
+        """Nothing is queued on the socket: every closed connection's session ends."""
+        for ident in list(self._draining):
+            self._release(ident)
+
     def _release(self, identity: bytes) -> None:
-        """End the session of a connection that closed; what it had queued is dropped quietly
-        (:meth:`handle`), not refused."""
+        """End the session of a connection that closed; anything read from it later is dropped
+        quietly as late (:meth:`handle`), not refused."""
         self._close(identity)
+        self._forget(identity)
+
+    def _forget(self, identity: bytes) -> None:
         self._gone[identity] = None
         while len(self._gone) > MAX_GONE:
             self._gone.popitem(last=False)
@@ -240,7 +305,7 @@ class LearnerServer:
                 raise
             self.dropped_sends += 1
             # Its connection closed before its close event was read: same as that event.
-            self._release(identity)
+            self._closed(identity)
 
     def refuse(self, identity: bytes, code: str, message: str, about: str) -> None:
         self.errors += 1
@@ -268,7 +333,7 @@ class LearnerServer:
     def publish(self, stream: str = "", seq: str = "", frame: int = 0) -> None:
         parts = self._current_weights(stream, seq, frame)[1]
         for ident, s in list(self.sessions.items()):
-            if not s.hello.weights:
+            if not s.hello.weights or ident in self._draining:  # closed: nobody to push to
                 continue
             if s.pushes >= MAX_UNANSWERED_PUSHES:
                 self.withheld_pushes += 1
@@ -280,11 +345,11 @@ class LearnerServer:
 
     def handle(self, identity: bytes, parts: list) -> None:
         """Decode, validate and act on one message; never raises for a bad message."""
-        if identity in self._gone:  # its connection closed and its session was released
+        if identity in self._gone:  # its session ended with its connection: truly late
             self.late_messages += 1
             if identity == self._last_ended and _is_bye(parts):
-                # Its bye was queued before the close and read after it (the monitor's event is
-                # taken in first): the session still ended by bye, so --once may exit.
+                # A bye read after its closed connection's session was released: the session
+                # still ended by bye, so --once may exit.
                 self._bye_ended = True
             return
         try:
@@ -349,6 +414,10 @@ class LearnerServer:
             raise P.ProtocolError(f"hello: {msg.model} takes {self.spec.patch_size}px patches "
                                   f"with {self.spec.norm!r} normalisation, not "
                                   f"{msg.patch_size}px {msg.norm!r}")
+        for ident in [i for i in self._draining if self.sessions[i].hello.stream == msg.stream]:
+            # Its tracker is back on a new connection (it closes the old one first): what the
+            # old one still had queued is superseded, and dropped as late.
+            self._release(ident)
         if any(s.hello.stream == msg.stream for s in self.sessions.values()):
             raise P.ProtocolError(f"hello: stream {msg.stream!r} is already connected")
         if len(self.sessions) >= MAX_STREAMS:
@@ -481,6 +550,8 @@ class LearnerServer:
                      f"{len(self.sessions)} streams")
 
     def _close(self, identity: bytes, bye: bool = False) -> None:
+        if self._draining.pop(identity, None) is not None and bye:
+            self._forget(identity)  # its connection is closed: nothing may follow its bye
         s = self.sessions.pop(identity, None)
         if s is not None:
             self._bye_ended, self._last_ended = bye, identity
