@@ -14,8 +14,11 @@ wherever the modes differ (:class:`DeterministicPolicy`, :class:`AsyncPolicy`):
     The tracker never waits. Sends that would block (the learner's queue is full, or it is
     stopped) drop that frame's observation and count it; between frames the newest weights
     received, if any, are applied (older ones are discarded on arrival). The welcome is waited
-    for at most ``HANDSHAKE_WAIT`` seconds and ``seq_done`` a couple of seconds, and a refusal
-    is counted in :class:`LinkStats` but does not stop the tracker.
+    for at most ``HANDSHAKE_WAIT`` seconds, and a refusal is counted in :class:`LinkStats` but
+    does not stop the tracker. Only the end of a sequence waits on the learner: ``seq_end``
+    waits for room in the queue and ``seq_done`` is waited for, both as long as the learner
+    keeps answering (``SEQ_DONE_QUIET``), so that the frames still queued are handled and the
+    summary comes.
 
 A learner that is lost (it exited, or stopped answering heartbeats) leaves the link offline;
 with ``reconnect_wait`` > 0 the link reconnects to a learner restarted on the same endpoint,
@@ -63,6 +66,13 @@ HEARTBEAT_IVL_MS = 1000
 HEARTBEAT_TIMEOUT_MS = 5000
 QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
 HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
+# Async mode, at the end of a sequence: seconds without any message from the learner after which
+# the tracker stops waiting for room for seq_end and for seq_done. Up to 16 + 64 frames may be
+# queued ahead of seq_end (PROTOCOL.md §9), each costing the learner a describe and maybe a
+# training step (AlexNet3 on 2 cores: 20-50 ms and 0.3-1 s), shared with every other stream;
+# so the wait goes on while answers come (an ack per frame, pushes), not for a fixed time. A
+# dead or stalled learner ends it sooner: it is lost (HEARTBEAT_TIMEOUT_MS).
+SEQ_DONE_QUIET = 10.0
 LOSS_GRACE_MS = 100  # on a loss, messages already arriving on the data connection are taken in
 
 Labels = tuple[int, list[int]]  # (frame, the tracker's identity of each of its patches; 0: none)
@@ -97,10 +107,13 @@ class LinkStats:
 
 
 class _Wait(NamedTuple):
-    """How long to wait for an answer, and whether its absence is a :class:`LearnerError`."""
+    """How long to wait for an answer, and whether its absence is a :class:`LearnerError`;
+    ``renew``: the limit runs again from each message taken in (the learner is working
+    through what was queued ahead of the answer)."""
 
     limit: float
     required: bool
+    renew: bool = False
 
 
 class DeterministicPolicy:
@@ -161,7 +174,7 @@ class AsyncPolicy:
     """
 
     name = "async"
-    linger_ms = 500  # the final bye usually leaves, without hanging on a stopped learner
+    linger_ms = 500  # the final bye leaves a live learner, without hanging on a stopped one
     blocking_sends = False  # a full queue drops the message (counted) instead of waiting
     newest_weights_only = True  # nobody waits for a given version: older weights are useless
     errors_fatal = False  # counted in the stats; the tracker goes on
@@ -175,7 +188,10 @@ class AsyncPolicy:
         return None
 
     def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
-        return _Wait(2.0 if wait is None else wait, required=False)
+        # Read at call time, as HANDSHAKE_WAIT. A caller's limit is a fixed one.
+        if wait is not None:
+            return _Wait(wait, required=False)
+        return _Wait(SEQ_DONE_QUIET, required=False, renew=True)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
         """The newest weights received since the last call, or None. Acknowledgements are not
@@ -206,6 +222,8 @@ class LearnerLink:
     reconnect_wait : seconds to wait for a restarted learner (module docstring); 0: a lost
         learner stays lost
     curve : keys for a CURVE learner (PROTOCOL.md §13), applied to both connections
+    context : the ZeroMQ context to use; by default the link has its own, which
+        :meth:`close` terminates so that what is still queued (the bye) leaves first
     """
 
     def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
@@ -225,7 +243,11 @@ class LearnerLink:
         self.endpoint = endpoint
         self.reconnect_wait = reconnect_wait
         self.curve = curve
-        self._ctx = context or zmq.Context.instance()
+        # Its own context unless given one: terminating it is the only way to wait until the
+        # queue has left (within the linger), and a process with several links must not wait
+        # on the others' queues.
+        self._own_context = context is None
+        self._ctx = context or zmq.Context()
         self._open()
         self.seq: str | None = None
         self.frame = 0  # last frame sent
@@ -300,7 +322,7 @@ class LearnerLink:
 
     def _shut(self) -> None:
         self._pulse.disable_monitor()
-        self._monitor.close()
+        self._monitor.close(linger=0)
         self._pulse.close()
         self.sock.close(linger=0 if self._offline else None)
 
@@ -417,7 +439,7 @@ class LearnerLink:
         """Take in messages until ``ready()``, for at most ``within.limit`` seconds (default:
         the link's timeout, required); then raise :class:`LearnerError` naming ``what`` or, if
         the answer was not required, return False."""
-        limit, required = within or _Wait(self.timeout, required=True)
+        limit, required, renew = within or _Wait(self.timeout, required=True)
         deadline = time.monotonic() + limit
         while not ready():
             left = deadline - time.monotonic()
@@ -425,7 +447,8 @@ class LearnerLink:
                 if required:
                     raise LearnerError(f"no {what} from the learner within {limit:.0f}s")
                 return False
-            self._receive(int(min(left, 1.0) * 1000) + 1)
+            if self._receive(int(min(left, 1.0) * 1000) + 1) and renew:
+                deadline = time.monotonic() + limit
         return True
 
     def _drain(self) -> None:
@@ -609,22 +632,39 @@ class LearnerLink:
 
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
         """Close the sequence; returns the learner's summary, or None if it did not come in
-        time (async mode waits at most ``wait`` seconds, default 2) or the learner is lost."""
+        time or the learner is lost.
+
+        Async mode does not drop the ``seq_end`` on a full queue: it waits for room, and then
+        for the summary, each until ``SEQ_DONE_QUIET`` seconds pass without a message from the
+        learner, or at most ``wait`` seconds when given.
+        """
+        within = self.policy.seq_done_wait(self.timeout, wait)
+        end = P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames)
         try:
-            if self._send(P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames),
-                          block=self.policy.blocking_sends):
-                self._wait(lambda: self._done is not None, "seq_done",
-                           self.policy.seq_done_wait(self.timeout, wait))
+            if self.policy.blocking_sends:
+                sent = self._send(end)
+            else:  # each try either sends or takes in what the learner answered meanwhile
+                sent = self._wait(lambda: self._send(end, block=False), "room for seq_end",
+                                  within)
+            if sent:
+                self._wait(lambda: self._done is not None, "seq_done", within)
         except LearnerLost:
             pass
         done, self.seq = self._done, None
         return done
 
     def close(self) -> None:
+        """Say bye and close. The bye waits for room in the queue, and what is queued for
+        leaving, up to the policy's linger each; a link with its own context waits for that by
+        terminating it."""
+        linger = _Wait(self.policy.linger_ms / 1000, required=False)
         try:
             if not self._offline:
-                self._send(P.Bye(stream=self.hello.stream), block=False)
-        except LearnerLost:
+                bye = P.Bye(stream=self.hello.stream)
+                self._wait(lambda: self._send(bye, block=False), "room for bye", linger)
+        except LearnerError:  # lost, or an answer taken in meanwhile: nothing left to say
             pass
         finally:
             self._shut()
+            if self._own_context:
+                self._ctx.term()
