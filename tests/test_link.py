@@ -1,6 +1,7 @@
 """The tracker's learner link against a scripted stand-in learner (no CNN involved)."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -194,4 +195,92 @@ def test_async_link_keeps_no_table_of_every_ack(tmp_path):
     assert len(link._acks) <= 1  # a camera's endless sequence stays bounded
     link.close()
     fake.join(5)
+    ctx.term()
+
+
+class SlowLearner(threading.Thread):
+    """Takes in one message at a time and ``delay`` seconds per frame, with room for two
+    queued: an async tracker's queue fills and its sends drop. Answers seq_end with the count
+    of frames it received, unless ``answer_end`` is false."""
+
+    def __init__(self, ctx, endpoint, delay, answer_end=True):
+        super().__init__(daemon=True)
+        self.sock = ctx.socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.RCVHWM, 2)
+        self.sock.bind(endpoint)
+        self.delay, self.answer_end = delay, answer_end
+        self.frames, self.got = 0, []
+
+    def send(self, ident, msg):
+        self.sock.send_multipart([ident, *P.encode(msg)])
+
+    def run(self):
+        while self.sock.poll(30_000):
+            ident, *parts = self.sock.recv_multipart()
+            msg = P.decode(parts)
+            self.got.append(msg.TYPE)
+            if isinstance(msg, P.Hello):
+                self.send(ident, P.Welcome(stream="t", model="alexnet3", patch_size=4,
+                                           norm="imagenet", model_version=0, digest="",
+                                           batch_size=20, buffer_length=19))
+            elif isinstance(msg, (P.SeqStart, P.Frame)):
+                if isinstance(msg, P.Frame):
+                    time.sleep(self.delay)
+                    self.frames += 1
+                self.send(ident, P.Ack(stream="t", seq=msg.seq, frame=getattr(msg, "frame", 0),
+                                       model_version=0))
+            elif isinstance(msg, P.SeqEnd) and self.answer_end:
+                self.send(ident, P.SeqDone(stream="t", seq=msg.seq, frames=self.frames,
+                                           triplets=0, batches=0, model_version=0))
+            elif isinstance(msg, P.Bye):
+                return
+
+
+def stream_frames(link, frames: int) -> None:
+    big = np.zeros((4, 64, 64, 3), np.uint8)  # 48 KiB a frame: few fit in the socket buffers
+    for frame in range(1, frames + 1):
+        link.send_frame(frame, np.zeros((4, 4)), big)
+
+
+def test_async_end_waits_for_the_queued_frames_and_the_summary(tmp_path):
+    """The learner is far behind when the sequence ends: seq_end waits for room (not dropped
+    as frames are), and seq_done for every frame queued ahead of it, longer than any fixed
+    couple of seconds; then the bye leaves before close() returns."""
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/slow.sock"
+    slow = SlowLearner(ctx, endpoint, delay=0.15)
+    slow.start()
+    link = LearnerLink(endpoint, HELLO, mode="async")  # its own context
+    link.connect()
+    link.start_sequence("s")
+    stream_frames(link, 40)
+    assert link.stats.dropped > 0  # the queue was full when the sequence ended
+    summary = link.end_sequence(40)
+    assert summary is not None and summary.frames == link.stats.sent, summary
+    link.close()
+    slow.join(10)
+    assert slow.got[-2:] == ["seq_end", "bye"] and not slow.is_alive()
+    slow.sock.close(0)
+    ctx.term()
+
+
+def test_async_end_gives_up_on_a_learner_that_stops_answering(tmp_path, monkeypatch):
+    import tracker_proc.link as link_module
+
+    monkeypatch.setattr(link_module, "SEQ_DONE_QUIET", 0.5)
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/mute.sock"
+    mute = SlowLearner(ctx, endpoint, delay=0.0, answer_end=False)
+    mute.start()
+    link = LearnerLink(endpoint, HELLO, mode="async", context=ctx)
+    link.connect()
+    link.start_sequence("s")
+    stream_frames(link, 5)
+    t0 = time.monotonic()
+    assert link.end_sequence(5) is None
+    assert time.monotonic() - t0 < 5  # the quiet limit after the last answer, not the timeout
+    assert not link.stats.lost
+    link.close()
+    mute.join(10)
+    mute.sock.close(0)
     ctx.term()

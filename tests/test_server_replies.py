@@ -468,8 +468,9 @@ def test_once_ends_on_the_last_bye_not_on_a_closed_connection_or_silence():
 
 
 def test_a_bye_read_after_its_connection_closed_still_ends_once():
-    """A tracker sends bye and exits: the monitor's close event can be taken in before the bye
-    it queued. The session ended by bye all the same, so --once must exit, not wait for ever."""
+    """A bye read after its closed connection's session was released (the serving loop handles
+    what was queued first, test below; this is the fallback): it is late, but the session
+    ended by bye all the same, so --once must exit, not wait for ever."""
     srv = Server(once=True)
     srv.close()  # its loop stopped: the messages are handled here, in the order that races
     ctx = zmq.Context()
@@ -497,3 +498,74 @@ def test_a_bye_read_after_its_connection_closed_still_ends_once():
         server.sock.close(0)
         ctx.destroy(linger=0)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ------------------------------------------------- §9: a closed connection's queued messages
+
+
+def slow_describe(srv: Server, monkeypatch, seconds: float, seen: list | None = None) -> None:
+    """Make ``describe`` take ``seconds``: the learner is busy while a peer's messages and its
+    close event queue up; ``seen`` gets the streams with a session at each call."""
+    real = srv.learner.describe
+
+    def slow(patches):
+        if seen is not None:
+            seen.append({s.hello.stream for s in list(srv.server.sessions.values())})
+        time.sleep(seconds)
+        return real(patches)
+
+    monkeypatch.setattr(srv.learner, "describe", slow)
+
+
+def test_what_a_connection_queued_before_it_closed_is_handled_in_order(monkeypatch):
+    """A tracker sends its last frame, seq_end and bye and exits while the learner is busy: the
+    close event is there before those messages are read. They are handled all the same (the
+    sequence's summary logged, the session ended by bye, so --once exits), none is late."""
+    srv = Server(once=True)
+    try:
+        sock, name = srv.session(seq="q")
+        slow_describe(srv, monkeypatch, 1.0)
+        patches = np.full((1, SIDE, SIDE, 3), 7, np.uint8)
+        for msg in (P.Describe(stream=name, request=1, patches=patches),
+                    P.Frame(stream=name, seq="q", frame=1, boxes=np.ones((1, 4)),
+                            patches=patches),
+                    P.SeqEnd(stream=name, seq="q", frames=1), P.Bye(stream=name)):
+            sock.send_multipart(P.encode(msg))
+        sock.close(linger=5000)  # the messages leave, then the connection closes
+        srv.thread.join(20)
+        assert not srv.thread.is_alive(), srv.log[-5:]  # the bye ended the last session
+        log = "\n".join(srv.log)
+        assert f"stream {name!r}: its connection closed" in log  # seen before the messages
+        assert f"{name}/q: 1 frames" in log  # the frame and seq_end were handled
+        assert srv.server.late_messages == 0 and srv.server.after_close == 3, log
+        assert srv.server.errors == 0 and not srv.server.sessions
+    finally:
+        srv.close()
+
+
+def test_a_closed_connection_is_released_while_other_streams_keep_the_learner_busy(
+        monkeypatch):
+    """A stream whose connection closes with nothing queued is released within a few rounds of
+    the other connections' messages, not when the socket next runs empty."""
+    srv = Server()
+    try:
+        gone, gone_name = srv.session()
+        busy, busy_name = srv.session()
+        seen: list[set] = []
+        slow_describe(srv, monkeypatch, 0.2, seen)
+        requests = 10
+        for r in range(requests):  # pipelined: the socket never runs empty meanwhile
+            busy.send_multipart(P.encode(P.Describe(
+                stream=busy_name, request=r, patches=np.zeros((0, SIDE, SIDE, 3), np.uint8))))
+        time.sleep(0.05)  # the first is being described
+        gone.close(0)
+        for r in range(requests):
+            reply = srv.recv(busy)
+            assert isinstance(reply, P.Descriptors) and reply.request == r, reply
+        assert gone_name in seen[0] and gone_name not in seen[-1], seen
+        released = next(i for i, streams in enumerate(seen) if gone_name not in streams)
+        assert released <= 2 + server_module.DRAIN_ROUNDS, seen
+        assert busy_name in seen[-1] and has_session(srv, busy)
+        assert srv.server.late_messages == 0
+    finally:
+        srv.close()
