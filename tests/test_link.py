@@ -131,7 +131,7 @@ def test_async_link_never_waits_on_an_absent_learner(tmp_path, monkeypatch):
     for frame in range(1, 41):
         link.send_frame(frame, np.zeros((1, 4)), patches)
         assert link.weights_due(frame) is None
-    assert link.end_sequence(40, wait=0.1) is None
+    assert link.end_sequence(40) is None  # no learner connected: nobody to wait for
     assert time.monotonic() - t0 < 5
     # The queue holds QUEUE_FRAMES messages (hello and seq_start among them); the rest drop.
     assert link.stats.dropped > 0 and link.stats.sent + link.stats.dropped == 40
@@ -201,9 +201,9 @@ def test_async_link_keeps_no_table_of_every_ack(tmp_path):
 class SlowLearner(threading.Thread):
     """Takes in one message at a time and ``delay`` seconds per frame, with room for two
     queued: an async tracker's queue fills and its sends drop. Answers seq_end with the count
-    of frames it received, unless ``answer_end`` is false."""
+    of frames it received (``answer_end`` "done"), a refusal ("refuse") or nothing (None)."""
 
-    def __init__(self, ctx, endpoint, delay, answer_end=True):
+    def __init__(self, ctx, endpoint, delay, answer_end="done"):
         super().__init__(daemon=True)
         self.sock = ctx.socket(zmq.ROUTER)
         self.sock.setsockopt(zmq.RCVHWM, 2)
@@ -229,9 +229,11 @@ class SlowLearner(threading.Thread):
                     self.frames += 1
                 self.send(ident, P.Ack(stream="t", seq=msg.seq, frame=getattr(msg, "frame", 0),
                                        model_version=0))
-            elif isinstance(msg, P.SeqEnd) and self.answer_end:
+            elif isinstance(msg, P.SeqEnd) and self.answer_end == "done":
                 self.send(ident, P.SeqDone(stream="t", seq=msg.seq, frames=self.frames,
                                            triplets=0, batches=0, model_version=0))
+            elif isinstance(msg, P.SeqEnd) and self.answer_end == "refuse":
+                self.send(ident, P.Error(code="bad_call", message="no", about="seq_end"))
             elif isinstance(msg, P.Bye):
                 return
 
@@ -264,21 +266,20 @@ def test_async_end_waits_for_the_queued_frames_and_the_summary(tmp_path):
     ctx.term()
 
 
-def test_async_end_gives_up_on_a_learner_that_stops_answering(tmp_path, monkeypatch):
-    import tracker_proc.link as link_module
-
-    monkeypatch.setattr(link_module, "SEQ_DONE_QUIET", 0.5)
+@pytest.mark.parametrize(("answer", "timeout"), [(None, 0.5), ("refuse", 300)])
+def test_async_end_gives_up_on_a_learner_that_does_not_answer_it(tmp_path, answer, timeout):
+    """Silent after the last ack: one silence of the link's timeout; refused: at once."""
     ctx = zmq.Context()
     endpoint = f"ipc://{tmp_path}/mute.sock"
-    mute = SlowLearner(ctx, endpoint, delay=0.0, answer_end=False)
+    mute = SlowLearner(ctx, endpoint, delay=0.0, answer_end=answer)
     mute.start()
-    link = LearnerLink(endpoint, HELLO, mode="async", context=ctx)
+    link = LearnerLink(endpoint, HELLO, mode="async", context=ctx, timeout=timeout)
     link.connect()
     link.start_sequence("s")
     stream_frames(link, 5)
     t0 = time.monotonic()
     assert link.end_sequence(5) is None
-    assert time.monotonic() - t0 < 5  # the quiet limit after the last answer, not the timeout
+    assert time.monotonic() - t0 < 5
     assert not link.stats.lost
     link.close()
     mute.join(10)

@@ -15,10 +15,10 @@ wherever the modes differ (:class:`DeterministicPolicy`, :class:`AsyncPolicy`):
     stopped) drop that frame's observation and count it; between frames the newest weights
     received, if any, are applied (older ones are discarded on arrival). The welcome is waited
     for at most ``HANDSHAKE_WAIT`` seconds, and a refusal is counted in :class:`LinkStats` but
-    does not stop the tracker. Only the end of a sequence waits on the learner: ``seq_end``
-    waits for room in the queue and ``seq_done`` is waited for, both as long as the learner
-    keeps answering (``SEQ_DONE_QUIET``), so that the frames still queued are handled and the
-    summary comes.
+    does not stop the tracker. Only the end of a sequence waits on a connected learner:
+    ``seq_end`` waits for room in the queue and ``seq_done`` is waited for, both as long as the
+    learner keeps answering (:meth:`AsyncPolicy.seq_done_wait`), so that the frames still
+    queued are handled and the summary comes.
 
 A learner that is lost (it exited, or stopped answering heartbeats) leaves the link offline;
 with ``reconnect_wait`` > 0 the link reconnects to a learner restarted on the same endpoint,
@@ -66,13 +66,6 @@ HEARTBEAT_IVL_MS = 1000
 HEARTBEAT_TIMEOUT_MS = 5000
 QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
 HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
-# Async mode, at the end of a sequence: seconds without any message from the learner after which
-# the tracker stops waiting for room for seq_end and for seq_done. Up to 16 + 64 frames may be
-# queued ahead of seq_end (PROTOCOL.md §9), each costing the learner a describe and maybe a
-# training step (AlexNet3 on 2 cores: 20-50 ms and 0.3-1 s), shared with every other stream;
-# so the wait goes on while answers come (an ack per frame, pushes), not for a fixed time. A
-# dead or stalled learner ends it sooner: it is lost (HEARTBEAT_TIMEOUT_MS).
-SEQ_DONE_QUIET = 10.0
 LOSS_GRACE_MS = 100  # on a loss, messages already arriving on the data connection are taken in
 
 Labels = tuple[int, list[int]]  # (frame, the tracker's identity of each of its patches; 0: none)
@@ -139,8 +132,9 @@ class DeterministicPolicy:
         """The wait for the acknowledgement of ``seq_start`` (frame 0)."""
         return _Wait(timeout, required=True)
 
-    def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
-        """The wait for ``seq_done``; ``wait`` is the caller's limit, which only async uses."""
+    def seq_done_wait(self, timeout: float, wait: float | None, connected: bool) -> _Wait:
+        """The wait for ``seq_done``; ``wait`` is the caller's limit and ``connected`` whether
+        a learner answers the link's idle connection, which only async uses."""
         return _Wait(timeout, required=True)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
@@ -187,11 +181,16 @@ class AsyncPolicy:
     def seq_start_wait(self, timeout: float) -> _Wait | None:
         return None
 
-    def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
-        # Read at call time, as HANDSHAKE_WAIT. A caller's limit is a fixed one.
-        if wait is not None:
+    def seq_done_wait(self, timeout: float, wait: float | None, connected: bool) -> _Wait:
+        """Also the wait for room for ``seq_end``. Up to 16 + 64 frames may be queued ahead of
+        it (PROTOCOL.md §9), each a describe and maybe a training step for the learner, which
+        it shares with every other stream: from 0.3 s to over 10 s a step on a loaded 2-core
+        machine. So no fixed limit fits; the wait lasts while answers come (an ack per frame,
+        pushes), each silence up to ``timeout`` as a deterministic wait. A dead or stalled
+        learner ends it sooner (it is lost), and with none connected nobody is waited for."""
+        if wait is not None:  # the caller's limit, a fixed one
             return _Wait(wait, required=False)
-        return _Wait(SEQ_DONE_QUIET, required=False, renew=True)
+        return _Wait(timeout if connected else 0.0, required=False, renew=True)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
         """The newest weights received since the last call, or None. Acknowledgements are not
@@ -256,6 +255,7 @@ class LearnerLink:
         self._weights: dict[int, P.Weights] = {}
         self._arrived: dict[int, float] = {}  # version -> perf_counter() when taken in
         self._done: P.SeqDone | None = None
+        self._end_refused = False  # the learner refused this sequence's seq_end
         self.welcome: P.Welcome | None = None
         self._offline = ""  # why the learner is lost, while it is
         self._last_ack = -1  # the highest frame of this sequence acknowledged (0: seq_start)
@@ -430,6 +430,7 @@ class LearnerLink:
             self.welcome = msg
         elif isinstance(msg, P.Error):
             self.stats.refused += 1
+            self._end_refused |= msg.about == P.SeqEnd.TYPE  # no seq_done will come
             self.stats.errors.append(f"{msg.code}: {msg.message}")
             if self.policy.errors_fatal:
                 raise LearnerError(f"the learner refused {msg.about or 'a message'}: "
@@ -635,19 +636,21 @@ class LearnerLink:
         time or the learner is lost.
 
         Async mode does not drop the ``seq_end`` on a full queue: it waits for room, and then
-        for the summary, each until ``SEQ_DONE_QUIET`` seconds pass without a message from the
-        learner, or at most ``wait`` seconds when given.
+        for the summary, each while the learner keeps answering (no silence longer than the
+        link's timeout), or at most ``wait`` seconds when given.
         """
-        within = self.policy.seq_done_wait(self.timeout, wait)
         end = P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames)
+        self._end_refused = False
         try:
+            within = self.policy.seq_done_wait(self.timeout, wait, self._answered)
             if self.policy.blocking_sends:
                 sent = self._send(end)
             else:  # each try either sends or takes in what the learner answered meanwhile
                 sent = self._wait(lambda: self._send(end, block=False), "room for seq_end",
                                   within)
             if sent:
-                self._wait(lambda: self._done is not None, "seq_done", within)
+                self._wait(lambda: self._done is not None or self._end_refused, "seq_done",
+                           within)
         except LearnerLost:
             pass
         done, self.seq = self._done, None
