@@ -168,6 +168,114 @@ def test_two_trackers_share_one_learner(short_dir, pretrained_digest):
           f"{len(shared)} trained versions pushed to both, {len(common_swaps)} applied by both")
 
 
+# ------------------------------------------------------------------------- async stream ends
+
+ASYNC_FRAMES = 120
+ASYNC_SEQS = {"cam-0": dict(name="ASYNC-0", seed=2), "cam-1": dict(name="ASYNC-1", seed=3)}
+
+
+def start_async_trackers(short_dir: Path, endpoint: str, frames: dict[str, int],
+                         ) -> dict[str, subprocess.Popen]:
+    """One async hybrid tracker per stream of ``ASYNC_SEQS``, started together, on a clean
+    sequence of ``frames[stream]`` frames; stderr goes to ``<stream>.err``."""
+    data = short_dir / "data"
+    for stream, spec in ASYNC_SEQS.items():
+        make_sequence(data, num_frames=frames[stream], num_objects=3, det_miss_rate=0.0,
+                      false_positive_rate=0.0, **spec)
+    return {stream: subprocess.Popen(
+        [sys.executable, "-m", "tracker_proc", "--seq", str(data / spec["name"]), "--out",
+         str(short_dir / stream), "--endpoint", endpoint, "--stream", stream,
+         "--tracker", "hybrid", "--mode", "async", "--max-frames", str(frames[stream]),
+         "--threads", "1"], cwd=ROOT, env=env(), stdout=subprocess.DEVNULL,
+        stderr=(short_dir / f"{stream}.err").open("w")) for stream, spec in ASYNC_SEQS.items()}
+
+
+def kill_all(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def late_messages(log: str) -> int:
+    return int(re.search(r"stopped: .*?, (\d+) late messages dropped", log).group(1))
+
+
+def check_summary(short_dir: Path, stream: str, log: str) -> dict:
+    """The stream's run.json holds the learner's seq_done, which counts every frame the
+    tracker sent, and the learner logged the sequence's line."""
+    name = ASYNC_SEQS[stream]["name"]
+    run = json.loads((short_dir / stream / f"{name}.run.json").read_text())
+    done = run["learner"]
+    assert done is not None, f"{stream}: no seq_done in run.json"
+    assert (done["stream"], done["seq"]) == (stream, name)
+    assert run["sent"] >= 1 and done["frames"] == run["sent"], (run["sent"], done)
+    assert f"{stream}/{name}: {done['frames']} frames, " in log, log[-3000:]
+    return run
+
+
+@pytest.mark.slow
+def test_two_async_streams_end_with_every_message_handled(short_dir):
+    """Two async trackers started together on one learner: what each had queued when its
+    sequence ended, its seq_end and its bye included, is handled before its session ends."""
+    endpoint = f"ipc://{short_dir}/learner.sock"
+    learner_log = short_dir / "learner.log"
+    learner = start_learner(endpoint, learner_log, "--once")
+    trackers = start_async_trackers(short_dir, endpoint, dict.fromkeys(ASYNC_SEQS, ASYNC_FRAMES))
+    try:
+        codes = {s: p.wait(600) for s, p in trackers.items()}
+        learner_rc = learner.wait(120)  # --once: the last session ended by its bye
+    finally:
+        kill_all([*trackers.values(), learner])
+    log = learner_log.read_text()
+    for stream, rc in codes.items():
+        assert rc == 0, f"{stream}: exit {rc}\n{(short_dir / f'{stream}.err').read_text()[-3000:]}"
+    assert learner_rc == 0, log[-3000:]
+    assert late_messages(log) == 0, log[-3000:]
+    for stream in ASYNC_SEQS:
+        check_summary(short_dir, stream, log)
+        assert f"stream {stream!r} closed" in log
+
+
+@pytest.mark.slow
+def test_a_killed_async_stream_is_released_and_the_other_unaffected(short_dir):
+    """The same, with cam-1's tracker SIGKILLed mid-sequence (its sequence is longer, so that
+    it surely is): its session is released, cam-0 ends as if alone."""
+    endpoint = f"ipc://{short_dir}/learner.sock"
+    learner_log, trace = short_dir / "learner.log", short_dir / "trace.jsonl"
+    learner = start_learner(endpoint, learner_log, "--trace", str(trace))
+    trackers = start_async_trackers(short_dir, endpoint, {"cam-0": ASYNC_FRAMES, "cam-1": 400})
+
+    def observed(stream: str) -> int:
+        text = trace.read_text() if trace.exists() else ""
+        return sum(json.loads(line)["stream"] == stream for line in text.splitlines()
+                   if line.endswith("}"))
+
+    try:
+        deadline = time.monotonic() + 300
+        while observed("cam-1") < 10:  # the learner has seen some of its frames
+            assert time.monotonic() < deadline and trackers["cam-1"].poll() is None, \
+                learner_log.read_text()[-3000:]
+            time.sleep(0.2)
+        trackers["cam-1"].send_signal(signal.SIGKILL)
+        trackers["cam-1"].wait(10)
+        rc = trackers["cam-0"].wait(600)
+        deadline = time.monotonic() + 60
+        while "stream 'cam-1' closed" not in learner_log.read_text():
+            assert time.monotonic() < deadline, learner_log.read_text()[-3000:]
+            time.sleep(0.2)
+        learner_rc = stop(learner)
+    finally:
+        kill_all([*trackers.values(), learner])
+    log = learner_log.read_text()
+    assert rc == 0, (short_dir / "cam-0.err").read_text()[-3000:]
+    assert learner_rc == 0, log[-3000:]
+    check_summary(short_dir, "cam-0", log)
+    assert "stream 'cam-1': its connection closed" in log
+    assert f"cam-1/{ASYNC_SEQS['cam-1']['name']}:" not in log  # killed before its seq_end
+    assert late_messages(log) == 0, log[-3000:]
+
+
 # ------------------------------------------------------------------------------- stream cleanup
 
 

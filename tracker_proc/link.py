@@ -184,10 +184,11 @@ class AsyncPolicy:
     def seq_done_wait(self, timeout: float, wait: float | None, connected: bool) -> _Wait:
         """Also the wait for room for ``seq_end``. Up to 16 + 64 frames may be queued ahead of
         it (PROTOCOL.md §9), each a describe and maybe a training step for the learner, which
-        it shares with every other stream: from 0.3 s to over 10 s a step on a loaded 2-core
-        machine. So no fixed limit fits; the wait lasts while answers come (an ack per frame,
-        pushes), each silence up to ``timeout`` as a deterministic wait. A dead or stalled
-        learner ends it sooner (it is lost), and with none connected nobody is waited for."""
+        it shares with every other stream: under a second a step on an idle machine, seconds
+        on a busy one. So no fixed limit fits; the wait lasts while answers come (an ack per
+        frame, pushes), each silence up to ``timeout`` as a deterministic wait. A dead or
+        stalled learner ends it sooner (it is lost), and with none connected nobody is waited
+        for."""
         if wait is not None:  # the caller's limit, a fixed one
             return _Wait(wait, required=False)
         return _Wait(timeout if connected else 0.0, required=False, renew=True)
