@@ -537,7 +537,8 @@ def test_what_a_connection_queued_before_it_closed_is_handled_in_order(monkeypat
         log = "\n".join(srv.log)
         assert f"stream {name!r}: its connection closed" in log  # seen before the messages
         assert f"{name}/q: 1 frames" in log  # the frame and seq_end were handled
-        assert srv.server.late_messages == 0 and srv.server.after_close == 3, log
+        # At least the frame, seq_end and bye (the describe too if the close came before it)
+        assert srv.server.late_messages == 0 and srv.server.after_close >= 3, log
         assert srv.server.errors == 0 and not srv.server.sessions
     finally:
         srv.close()
