@@ -1,6 +1,7 @@
 """The tracker's learner link against a scripted stand-in learner (no CNN involved)."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -130,7 +131,7 @@ def test_async_link_never_waits_on_an_absent_learner(tmp_path, monkeypatch):
     for frame in range(1, 41):
         link.send_frame(frame, np.zeros((1, 4)), patches)
         assert link.weights_due(frame) is None
-    assert link.end_sequence(40, wait=0.1) is None
+    assert link.end_sequence(40) is None  # no learner connected: nobody to wait for
     assert time.monotonic() - t0 < 5
     # The queue holds QUEUE_FRAMES messages (hello and seq_start among them); the rest drop.
     assert link.stats.dropped > 0 and link.stats.sent + link.stats.dropped == 40
@@ -194,4 +195,93 @@ def test_async_link_keeps_no_table_of_every_ack(tmp_path):
     assert len(link._acks) <= 1  # a camera's endless sequence stays bounded
     link.close()
     fake.join(5)
+    ctx.term()
+
+
+class SlowLearner(threading.Thread):
+    """Takes in one message at a time and ``delay`` seconds per frame, with room for two
+    queued: an async tracker's queue fills and its sends drop. Answers seq_end with the count
+    of frames it received (``answer_end`` "done"), a refusal ("refuse") or nothing (None)."""
+
+    def __init__(self, ctx, endpoint, delay, answer_end="done"):
+        super().__init__(daemon=True)
+        self.sock = ctx.socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.RCVHWM, 2)
+        self.sock.bind(endpoint)
+        self.delay, self.answer_end = delay, answer_end
+        self.frames, self.got = 0, []
+
+    def send(self, ident, msg):
+        self.sock.send_multipart([ident, *P.encode(msg)])
+
+    def run(self):
+        while self.sock.poll(30_000):
+            ident, *parts = self.sock.recv_multipart()
+            msg = P.decode(parts)
+            self.got.append(msg.TYPE)
+            if isinstance(msg, P.Hello):
+                self.send(ident, P.Welcome(stream="t", model="alexnet3", patch_size=4,
+                                           norm="imagenet", model_version=0, digest="",
+                                           batch_size=20, buffer_length=19))
+            elif isinstance(msg, (P.SeqStart, P.Frame)):
+                if isinstance(msg, P.Frame):
+                    time.sleep(self.delay)
+                    self.frames += 1
+                self.send(ident, P.Ack(stream="t", seq=msg.seq, frame=getattr(msg, "frame", 0),
+                                       model_version=0))
+            elif isinstance(msg, P.SeqEnd) and self.answer_end == "done":
+                self.send(ident, P.SeqDone(stream="t", seq=msg.seq, frames=self.frames,
+                                           triplets=0, batches=0, model_version=0))
+            elif isinstance(msg, P.SeqEnd) and self.answer_end == "refuse":
+                self.send(ident, P.Error(code="bad_call", message="no", about="seq_end"))
+            elif isinstance(msg, P.Bye):
+                return
+
+
+def stream_frames(link, frames: int) -> None:
+    big = np.zeros((4, 64, 64, 3), np.uint8)  # 48 KiB a frame: few fit in the socket buffers
+    for frame in range(1, frames + 1):
+        link.send_frame(frame, np.zeros((4, 4)), big)
+
+
+def test_async_end_waits_for_the_queued_frames_and_the_summary(tmp_path):
+    """The learner is far behind when the sequence ends: seq_end waits for room (not dropped
+    as frames are), and seq_done for every frame queued ahead of it, longer than any fixed
+    couple of seconds; then the bye leaves before close() returns."""
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/slow.sock"
+    slow = SlowLearner(ctx, endpoint, delay=0.15)
+    slow.start()
+    link = LearnerLink(endpoint, HELLO, mode="async")  # its own context
+    link.connect()
+    link.start_sequence("s")
+    stream_frames(link, 40)
+    assert link.stats.dropped > 0  # the queue was full when the sequence ended
+    summary = link.end_sequence(40)
+    assert summary is not None and summary.frames == link.stats.sent, summary
+    link.close()
+    slow.join(10)
+    assert slow.got[-2:] == ["seq_end", "bye"] and not slow.is_alive()
+    slow.sock.close(0)
+    ctx.term()
+
+
+@pytest.mark.parametrize(("answer", "timeout"), [(None, 0.5), ("refuse", 300)])
+def test_async_end_gives_up_on_a_learner_that_does_not_answer_it(tmp_path, answer, timeout):
+    """Silent after the last ack: one silence of the link's timeout; refused: at once."""
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/mute.sock"
+    mute = SlowLearner(ctx, endpoint, delay=0.0, answer_end=answer)
+    mute.start()
+    link = LearnerLink(endpoint, HELLO, mode="async", context=ctx, timeout=timeout)
+    link.connect()
+    link.start_sequence("s")
+    stream_frames(link, 5)
+    t0 = time.monotonic()
+    assert link.end_sequence(5) is None
+    assert time.monotonic() - t0 < 5
+    assert not link.stats.lost
+    link.close()
+    mute.join(10)
+    mute.sock.close(0)
     ctx.term()

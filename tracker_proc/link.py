@@ -14,8 +14,11 @@ wherever the modes differ (:class:`DeterministicPolicy`, :class:`AsyncPolicy`):
     The tracker never waits. Sends that would block (the learner's queue is full, or it is
     stopped) drop that frame's observation and count it; between frames the newest weights
     received, if any, are applied (older ones are discarded on arrival). The welcome is waited
-    for at most ``HANDSHAKE_WAIT`` seconds and ``seq_done`` a couple of seconds, and a refusal
-    is counted in :class:`LinkStats` but does not stop the tracker.
+    for at most ``HANDSHAKE_WAIT`` seconds, and a refusal is counted in :class:`LinkStats` but
+    does not stop the tracker. Only the end of a sequence waits on a connected learner:
+    ``seq_end`` waits for room in the queue and ``seq_done`` is waited for, both as long as the
+    learner keeps answering (:meth:`AsyncPolicy.seq_done_wait`), so that the frames still
+    queued are handled and the summary comes.
 
 A learner that is lost (it exited, or stopped answering heartbeats) leaves the link offline;
 with ``reconnect_wait`` > 0 the link reconnects to a learner restarted on the same endpoint,
@@ -98,10 +101,13 @@ class LinkStats:
 
 
 class _Wait(NamedTuple):
-    """How long to wait for an answer, and whether its absence is a :class:`LearnerError`."""
+    """How long to wait for an answer, and whether its absence is a :class:`LearnerError`;
+    ``renew``: the limit runs again from each message taken in (the learner is working
+    through what was queued ahead of the answer)."""
 
     limit: float
     required: bool
+    renew: bool = False
 
 
 class DeterministicPolicy:
@@ -127,8 +133,9 @@ class DeterministicPolicy:
         """The wait for the acknowledgement of ``seq_start`` (frame 0)."""
         return _Wait(timeout, required=True)
 
-    def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
-        """The wait for ``seq_done``; ``wait`` is the caller's limit, which only async uses."""
+    def seq_done_wait(self, timeout: float, wait: float | None, connected: bool) -> _Wait:
+        """The wait for ``seq_done``; ``wait`` is the caller's limit and ``connected`` whether
+        a learner answers the link's idle connection, which only async uses."""
         return _Wait(timeout, required=True)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
@@ -163,7 +170,7 @@ class AsyncPolicy:
     """
 
     name = "async"
-    linger_ms = 500  # the final bye usually leaves, without hanging on a stopped learner
+    linger_ms = 500  # the final bye leaves a live learner, without hanging on a stopped one
     blocking_sends = False  # a full queue drops the message (counted) instead of waiting
     newest_weights_only = True  # nobody waits for a given version: older weights are useless
     errors_fatal = False  # counted in the stats; the tracker goes on
@@ -176,8 +183,17 @@ class AsyncPolicy:
     def seq_start_wait(self, timeout: float) -> _Wait | None:
         return None
 
-    def seq_done_wait(self, timeout: float, wait: float | None) -> _Wait:
-        return _Wait(2.0 if wait is None else wait, required=False)
+    def seq_done_wait(self, timeout: float, wait: float | None, connected: bool) -> _Wait:
+        """Also the wait for room for ``seq_end``. Up to 16 + 64 frames may be queued ahead of
+        it (PROTOCOL.md §9), each a describe and maybe a training step for the learner, which
+        it shares with every other stream: under a second a step on an idle machine, seconds
+        on a busy one. So no fixed limit fits; the wait lasts while answers come (an ack per
+        frame, pushes), each silence up to ``timeout`` as a deterministic wait. A dead or
+        stalled learner ends it sooner (it is lost), and with none connected nobody is waited
+        for."""
+        if wait is not None:  # the caller's limit, a fixed one
+            return _Wait(wait, required=False)
+        return _Wait(timeout if connected else 0.0, required=False, renew=True)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
         """The newest weights received since the last call, or None. Acknowledgements are not
@@ -208,6 +224,8 @@ class LearnerLink:
     reconnect_wait : seconds to wait for a restarted learner (module docstring); 0: a lost
         learner stays lost
     curve : keys for a CURVE learner (PROTOCOL.md §13), applied to both connections
+    context : the ZeroMQ context to use; by default the link has its own, which
+        :meth:`close` terminates so that what is still queued (the bye) leaves first
     """
 
     def __init__(self, endpoint: str, hello: P.Hello, *, mode: str = "deterministic",
@@ -227,7 +245,11 @@ class LearnerLink:
         self.endpoint = endpoint
         self.reconnect_wait = reconnect_wait
         self.curve = curve
-        self._ctx = context or zmq.Context.instance()
+        # Its own context unless given one: terminating it is the only way to wait until the
+        # queue has left (within the linger), and a process with several links must not wait
+        # on the others' queues.
+        self._own_context = context is None
+        self._ctx = context or zmq.Context()
         self._open()
         self.seq: str | None = None
         self.frame = 0  # last frame sent
@@ -236,6 +258,7 @@ class LearnerLink:
         self._weights: dict[int, P.Weights] = {}
         self._arrived: dict[int, float] = {}  # version -> perf_counter() when taken in
         self._done: P.SeqDone | None = None
+        self._end_refused = False  # the learner refused this sequence's seq_end
         self.welcome: P.Welcome | None = None
         self._offline = ""  # why the learner is lost, while it is
         self._last_ack = -1  # the highest frame of this sequence acknowledged (0: seq_start)
@@ -311,7 +334,7 @@ class LearnerLink:
 
     def _shut(self) -> None:
         self._pulse.disable_monitor()
-        self._monitor.close()
+        self._monitor.close(linger=0)
         self._pulse.close()
         self.sock.close(linger=0 if self._offline else None)
 
@@ -419,6 +442,7 @@ class LearnerLink:
             self.welcome = msg
         elif isinstance(msg, P.Error):
             self.stats.refused += 1
+            self._end_refused |= msg.about == P.SeqEnd.TYPE  # no seq_done will come
             self.stats.errors.append(f"{msg.code}: {msg.message}")
             if self.policy.errors_fatal:
                 raise LearnerError(f"the learner refused {msg.about or 'a message'}: "
@@ -428,7 +452,7 @@ class LearnerLink:
         """Take in messages until ``ready()``, for at most ``within.limit`` seconds (default:
         the link's timeout, required); then raise :class:`LearnerError` naming ``what`` or, if
         the answer was not required, return False."""
-        limit, required = within or _Wait(self.timeout, required=True)
+        limit, required, renew = within or _Wait(self.timeout, required=True)
         deadline = time.monotonic() + limit
         while not ready():
             left = deadline - time.monotonic()
@@ -436,7 +460,8 @@ class LearnerLink:
                 if required:
                     raise LearnerError(f"no {what} from the learner within {limit:.0f}s")
                 return False
-            self._receive(int(min(left, 1.0) * 1000) + 1)
+            if self._receive(int(min(left, 1.0) * 1000) + 1) and renew:
+                deadline = time.monotonic() + limit
         return True
 
     def _drain(self) -> None:
@@ -652,22 +677,41 @@ class LearnerLink:
 
     def end_sequence(self, frames: int, wait: float | None = None) -> P.SeqDone | None:
         """Close the sequence; returns the learner's summary, or None if it did not come in
-        time (async mode waits at most ``wait`` seconds, default 2) or the learner is lost."""
+        time or the learner is lost.
+
+        Async mode does not drop the ``seq_end`` on a full queue: it waits for room, and then
+        for the summary, each while the learner keeps answering (no silence longer than the
+        link's timeout), or at most ``wait`` seconds when given.
+        """
+        end = P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames)
+        self._end_refused = False
         try:
-            if self._send(P.SeqEnd(stream=self.hello.stream, seq=self.seq, frames=frames),
-                          block=self.policy.blocking_sends):
-                self._wait(lambda: self._done is not None, "seq_done",
-                           self.policy.seq_done_wait(self.timeout, wait))
+            within = self.policy.seq_done_wait(self.timeout, wait, self._answered)
+            if self.policy.blocking_sends:
+                sent = self._send(end)
+            else:  # each try either sends or takes in what the learner answered meanwhile
+                sent = self._wait(lambda: self._send(end, block=False), "room for seq_end",
+                                  within)
+            if sent:
+                self._wait(lambda: self._done is not None or self._end_refused, "seq_done",
+                           within)
         except LearnerLost:
             pass
         done, self.seq = self._done, None
         return done
 
     def close(self) -> None:
+        """Say bye and close. The bye waits for room in the queue, and what is queued for
+        leaving, up to the policy's linger each; a link with its own context waits for that by
+        terminating it."""
+        linger = _Wait(self.policy.linger_ms / 1000, required=False)
         try:
             if not self._offline:
-                self._send(P.Bye(stream=self.hello.stream), block=False)
-        except LearnerLost:
+                bye = P.Bye(stream=self.hello.stream)
+                self._wait(lambda: self._send(bye, block=False), "room for bye", linger)
+        except LearnerError:  # lost, or an answer taken in meanwhile: nothing left to say
             pass
         finally:
             self._shut()
+            if self._own_context:
+                self._ctx.term()
