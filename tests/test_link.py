@@ -266,9 +266,15 @@ def test_async_end_waits_for_the_queued_frames_and_the_summary(tmp_path):
     ctx.term()
 
 
-@pytest.mark.parametrize(("answer", "timeout"), [(None, 0.5), ("refuse", 300)])
-def test_async_end_gives_up_on_a_learner_that_does_not_answer_it(tmp_path, answer, timeout):
-    """Silent after the last ack: one silence of the link's timeout; refused: at once."""
+@pytest.mark.parametrize(("answer", "timeout", "silence"),
+                         [(None, 0.5, 30.0), (None, 300, 0.5), ("refuse", 300, 30.0)])
+def test_async_end_gives_up_on_a_learner_that_does_not_answer_it(tmp_path, answer, timeout,
+                                                                 silence, monkeypatch):
+    """Silent after the last ack: one silence of ASYNC_END_SILENCE or the link's timeout,
+    the shorter; refused: at once."""
+    import tracker_proc.link as link_module
+
+    monkeypatch.setattr(link_module, "ASYNC_END_SILENCE", silence)
     ctx = zmq.Context()
     endpoint = f"ipc://{tmp_path}/mute.sock"
     mute = SlowLearner(ctx, endpoint, delay=0.0, answer_end=answer)

@@ -67,6 +67,10 @@ HEARTBEAT_TIMEOUT_MS = 5000
 QUEUE_FRAMES = 16  # frames in flight per direction before async sends start dropping
 HANDSHAKE_WAIT = 10.0  # async mode: seconds to wait for the welcome before going on without
 LOSS_GRACE_MS = 100  # on a loss, messages already arriving on the data connection are taken in
+# Async mode, end of a sequence: the longest silence waited for while the learner works through
+# the frames queued ahead of the summary. One frame's work is a describe and maybe a training
+# step: under a second on an idle CPU, up to 14 s measured on two cores shared by four runs.
+ASYNC_END_SILENCE = 30.0
 
 Labels = tuple[int, list[int]]  # (frame, the tracker's identity of each of its patches; 0: none)
 Described = tuple[np.ndarray, int]  # (the tracker's descriptors of a frame's patches, version)
@@ -188,12 +192,13 @@ class AsyncPolicy:
         it (PROTOCOL.md §9), each a describe and maybe a training step for the learner, which
         it shares with every other stream: under a second a step on an idle machine, seconds
         on a busy one. So no fixed limit fits; the wait lasts while answers come (an ack per
-        frame, pushes), each silence up to ``timeout`` as a deterministic wait. A dead or
-        stalled learner ends it sooner (it is lost), and with none connected nobody is waited
-        for."""
+        frame, pushes), each silence up to ``ASYNC_END_SILENCE`` (or ``timeout``, if shorter).
+        A dead or stalled learner ends it sooner (it is lost), and with none connected nobody
+        is waited for."""
         if wait is not None:  # the caller's limit, a fixed one
             return _Wait(wait, required=False)
-        return _Wait(timeout if connected else 0.0, required=False, renew=True)
+        silence = min(timeout, ASYNC_END_SILENCE)
+        return _Wait(silence if connected else 0.0, required=False, renew=True)
 
     def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
         """The newest weights received since the last call, or None. Acknowledgements are not
