@@ -209,16 +209,20 @@ class LearnerServer:
         only marks its session (:meth:`_closed`); the session ends by the bye among them, or
         once none of them is left (:meth:`_note_read`, :meth:`_release_drained`).
         """
-        self._peer_events()  # first, so that a reused fd is never taken for its old peer
+        self._peer_events()
         if not self.sock.poll(0):
             self._release_drained()
             return
         parts = self.sock.recv_multipart(copy=False)
-        identity = parts[0].bytes
+        # Again, now that the message is here: the events of its fd's earlier connection (its
+        # close, this one's accept) came before it and may have come since the call above; read
+        # later, they would be taken for this connection's once its fd is recorded.
+        self._peer_events()
+        identity, fd = parts[0].bytes, _source_fd(parts[0])
         self._note_read(identity)
         self.handle(identity, parts[1:])
         if identity in self.sessions and self.sessions[identity].fd is None:
-            self.sessions[identity].fd = _source_fd(parts[0])
+            self.sessions[identity].fd = fd
 
     def _peer_events(self) -> None:
         """Mark the session of every connection that closed (:meth:`_closed`).

@@ -57,12 +57,25 @@ class Server:
         self.thread = threading.Thread(target=self.server.serve, daemon=True)
         self.thread.start()
         self.names = (f"s{i}" for i in range(10**6))
+        self.sockets: list[zmq.Socket] = []
 
     def dealer(self) -> zmq.Socket:
         sock = self.ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
         sock.connect(self.server.endpoint)
+        self.sockets.append(sock)
         return sock
+
+    def hang_up(self, timeout: float = 10.0) -> None:
+        """Close every connection made and wait until the learner has released their sessions,
+        so that no release happens during the next test (which compares the learner's state)."""
+        for sock in self.sockets:
+            sock.close(0)
+        self.sockets.clear()
+        deadline = time.monotonic() + timeout
+        while self.server.sessions and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not self.server.sessions, f"sessions left open; log tail {self.log[-3:]}"
 
     def recv(self, sock: zmq.Socket) -> P.Message:
         assert sock.poll(REPLY_MS, zmq.POLLIN), f"no reply; log tail {self.log[-3:]}"
@@ -94,6 +107,14 @@ def srv():
     s = Server()
     yield s
     s.close()
+
+
+@pytest.fixture(autouse=True)
+def _hang_up(request):
+    """After each test on the shared server: its connections closed and their sessions gone."""
+    yield
+    if "srv" in request.fixturenames:
+        request.getfixturevalue("srv").hang_up()
 
 
 def pack(header: dict) -> bytes:
