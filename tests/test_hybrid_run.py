@@ -90,18 +90,20 @@ def test_hybrid_keeps_the_identity_the_paper_tracker_breaks(occluded, tmp_path):
 def test_hybrid_learns_swaps_and_is_deterministic(occluded, tmp_path):
     """Swaps are staged and put in use swap_spread (4) frames later, the memory re-described in
     the background meanwhile, and two runs are byte for byte the same; with swap_spread 0 the
-    memory is re-described at the swap, before the frame the weights came at."""
+    memory is re-described at the swap, before the frame the weights came at. (A lag of 2: at
+    the default 8 the first weights come too near the end of these 45 frames to be put in use.)"""
     seq, _ = occluded
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
-        _run("--seq", str(seq), "--out", str(out), "--tracker", "hybrid", launcher="launch")
+        _run("--seq", str(seq), "--out", str(out), "--tracker", "hybrid", "--lag", "2",
+             launcher="launch")
     report = json.loads((outs[0] / f"{NAME}.run.json").read_text())
     swaps = [s for s in report["swaps"] if s["version"] > 0]
     assert swaps  # learned weights in use
     assert all(s["frame"] == s["staged"] + 4 for s in swaps)
     assert report["stage_ms"]["stage"] > 0 and "redescribe" not in report["stage_ms"]
     assert ((outs[0] / f"{NAME}.txt").read_bytes() == (outs[1] / f"{NAME}.txt").read_bytes())
-    _run("--seq", str(seq), "--out", str(tmp_path / "c"), "--tracker", "hybrid",
+    _run("--seq", str(seq), "--out", str(tmp_path / "c"), "--tracker", "hybrid", "--lag", "2",
          "--hybrid-swap-spread", "0", launcher="launch")
     at_once = json.loads((tmp_path / "c" / f"{NAME}.run.json").read_text())
     assert at_once["stage_ms"]["redescribe"] > 0
