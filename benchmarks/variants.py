@@ -39,10 +39,10 @@ Detector
     each frame. Each box has a latent confidence: a true detection its detector score (PETS09:
     0.5 to 1), a false one a Beta(2, 3) draw (mean 0.4, 31% above 0.5), so that true boxes
     score higher on average but the two overlap. The file's score is
-    ``-0.5 + 140.5 * latent**2``, a monotone map onto [-0.5, 140], the range of MOTChallenge's
-    public DPM detections: raw scores, not probabilities;
-  - ``FALSEPOS-PROB``: the same boxes with their latent confidences as scores, probabilities:
-    what a calibrated detector with the same false positives would give.
+    ``-0.5 + 140.5 * latent``, an affine map onto [-0.5, 140], the range of MOTChallenge's
+    public DPM detections: raw scores, not probabilities (``bench_trackers.py`` also runs a
+    copy with the scores mapped back onto [0, 1] by their lowest and highest, which recovers
+    the latent confidences to within 1%).
 
 The source is ``../shared/data/PETS09-S2L1`` by default; it is never copied into the project.
 """
@@ -233,19 +233,17 @@ def false_positives(det: np.ndarray, length: int, width: int, height: int,
 
 
 def raw_scores(latent: np.ndarray) -> np.ndarray:
-    """Confidences in [0, 1] mapped monotonically onto :data:`RAW_SCORE_RANGE`."""
+    """Confidences in [0, 1] mapped affinely onto :data:`RAW_SCORE_RANGE`."""
     lo, hi = RAW_SCORE_RANGE
-    return lo + (hi - lo) * latent ** 2
+    return lo + (hi - lo) * latent
 
 
-def with_false_positives(seq, det: np.ndarray, gt: np.ndarray, root: Path,
-                         raw: bool = True) -> None:
-    """The detections and the FALSEPOS false positives, scores raw or as probabilities."""
+def with_false_positives(seq, det: np.ndarray, gt: np.ndarray, root: Path) -> None:
+    """The detections and the FALSEPOS false positives, their scores raw."""
     fp = false_positives(det, seq.num_frames, seq.info.width, seq.info.height)
     rows = np.concatenate([det, fp])
     rows = rows[np.argsort(rows[:, 0], kind="stable")]
-    if raw:
-        rows[:, 6] = raw_scores(rows[:, 6])
+    rows[:, 6] = raw_scores(rows[:, 6])
     _same_frames(seq, rows, gt, root)
 
 
@@ -259,8 +257,7 @@ CASES: dict[str, Callable] = {
     "JITTER": jitter,
     "DROPRANDOM": drop_random,
     "DROPOCCLUDER": drop_occluder,
-    "FALSEPOS": partial(with_false_positives, raw=True),
-    "FALSEPOS-PROB": partial(with_false_positives, raw=False),
+    "FALSEPOS": with_false_positives,
 }
 
 
