@@ -1,0 +1,71 @@
+"""bench_trackers.py --peers and peers.py: what they feed the trackers, without boxmot."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tracker_proc.motio import read_mot_file
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))  # bench_trackers imports its neighbours
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _load("bench_trackers")
+peers = _load("peers")
+
+
+def _det(scores) -> np.ndarray:
+    rows = np.full((len(scores), 10), -1.0)
+    rows[:, 0] = np.arange(1, len(scores) + 1)
+    rows[:, 2:6] = [10, 20, 30, 60]
+    rows[:, 6] = scores
+    return rows
+
+
+def test_scores_are_probabilities_only_within_0_1_or_minus_1():
+    assert bench.probabilities(_det([0.0, 0.5, 1.0, -1.0]))
+    assert not bench.probabilities(_det([0.2, 1.3]))
+    assert not bench.probabilities(_det([-0.5, 0.7]))
+
+
+def test_rescaled_copy_maps_scores_onto_0_1_and_links_the_frames(tmp_path):
+    src = tmp_path / "SEQ"
+    for d in ("img1", "gt", "det"):
+        (src / d).mkdir(parents=True)
+    (src / "img1" / "000001.jpg").write_bytes(b"x")
+    np.savetxt(src / "det" / "det.txt", _det([-0.5, 69.75, 140.0]), delimiter=",", fmt="%.3f")
+    (src / "seqinfo.ini").write_text("[Sequence]\nname=SEQ\n")
+    dst = bench.rescaled_copy(src, tmp_path / "copy" / "SEQ")
+    np.testing.assert_allclose(read_mot_file(dst / "det" / "det.txt")[:, 6], [0, 0.5, 1])
+    assert (dst / "img1").is_symlink() and (dst / "img1" / "000001.jpg").read_bytes() == b"x"
+    assert (dst / "seqinfo.ini").read_text() == "[Sequence]\nname=SEQ\n"
+
+
+def test_post_processing_scaled_or_at_the_papers_frame_counts():
+    frames = [*range(1, 11), *range(21, 31)]  # a gap of 10 missing frames
+    rows = _det(np.ones(len(frames)))
+    rows[:, 0], rows[:, 1] = frames, 1
+    assert len(bench.postprocessed(rows, 7.0, "raw")) == 20
+    assert len(bench.postprocessed(rows, 7.0, "LI")) == 20  # 7 frames/s: 4 frames at most
+    assert len(bench.postprocessed(rows, 7.0, "LI@30")) == 30  # 18 frames at most
+    assert len(bench.postprocessed(rows, 7.0, "GSI@30")) == 30
+
+
+def test_peers_get_corner_boxes_and_only_the_options_they_take():
+    boxes = peers.as_xyxy(_det([0.9]))
+    np.testing.assert_allclose(boxes, [[10, 20, 40, 80, 0.9, 0]], rtol=1e-6)
+    assert peers.options("bytetrack", 7.0) == {"frame_rate": 7.0}
+    assert peers.options("botsort", 7.0) == {"frame_rate": 7.0, "use_embeddings": False}
+    assert peers.options("ocsort", 7.0) == {}
+    assert peers.options("deepocsort", 7.0) == {"use_embeddings": False}
