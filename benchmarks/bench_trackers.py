@@ -219,6 +219,27 @@ def peer_row(r: dict) -> str:
             f"{r['IDF1']:.1f} | {r['HOTA']:.1f} | {r['IDSW']} | {r['FP']} | {r['FN']} |")
 
 
+def summary(results: dict[str, list[dict]]) -> list[str]:
+    """One line per sequence and kind of scores: the hybrid rows as they come (``raw``), and
+    the best peer row on MOTA and on IDF1 over every peer and post-processing."""
+    lines = ["| sequence | scores | hybrid, learning | hybrid, no learning | best peer MOTA | "
+             "best peer IDF1 |", "|---|---|---|---|---|---|"]
+    for name, table in results.items():
+        for scores in dict.fromkeys(r["scores"] for r in table):
+            rows = [r for r in table if r["scores"] == scores and "error" not in r]
+            own = {r["tracker"].split(" (")[0]: r for r in rows
+                   if r["tracker"].startswith("hybrid") and r["post"] == "raw"}
+            peer = [r for r in rows if not r["tracker"].startswith(("hybrid", "paper"))]
+            cells = [f"{own[k]['MOTA']:.1f} / {own[k]['IDF1']:.1f}" if k in own else "-"
+                     for k in ("hybrid, learning", "hybrid, no learning")]
+            for key in ("MOTA", "IDF1"):
+                best = max(peer, key=lambda r, k=key: r[k], default=None)
+                cells.append(f"{best[key]:.1f} ({best['tracker']}, {best['post']})" if best
+                             else "refused")
+            lines.append(f"| {name} | {scores} | {' | '.join(cells)} |")
+    return lines
+
+
 def suite(args: argparse.Namespace) -> list[Path]:
     """``--seq`` and, with ``--suite``, the sequences there (``--cases``: those ending in
     ``-CASE``)."""
@@ -263,6 +284,8 @@ def main_peers(args: argparse.Namespace) -> int:
         if args.json:
             args.json.write_text(json.dumps({"peers": peers, "cpu": cpu_model(),
                                              "results": results}, indent=1))
+    print("\nMOTA / IDF1 of the hybrid tracker against the best peer:")
+    print("\n".join(summary(results)))
     return 0
 
 
