@@ -308,7 +308,8 @@ def main() -> int:
     peers.add_argument("--post", nargs="+", choices=POST, default=["raw", "LI", "GSI"])
     peers.add_argument("--max-frames", type=int, help="smoke tests: the first N frames only")
     peers.add_argument("--reuse", action="store_true",
-                       help="score results already in --out instead of running again")
+                       help="score the results already in --out (of a run with the same "
+                            "--max-frames) instead of running again")
     peers.add_argument("--json", type=Path, help="also write every row to this file")
     args = p.parse_args()
     if not (args.seq / "det" / "det.txt").exists():
