@@ -1,6 +1,7 @@
 """Speed of every mode, side by side, on one sequence (a benchmark, not a test).
 
     .venv/bin/python benchmarks/speed.py [--seq DIR] [--repeats 3] [--max-frames N]
+                                         [--modes MODE ...] [--flags "..."]
                                          [--json FILE] [--no-quality]
 
 ``--tracker hybrid`` (the default) or ``paper``. Default sequence:
@@ -11,6 +12,9 @@ interleaved runs compare):
 - ``no-learning``, ``deterministic``, ``async``: ``launch.py`` in those modes;
 - ``async-realtime``: async with ``--realtime``, the sequence delivered at its own frame rate
   (frames that arrive while the tracker is busy skipped);
+- ``deterministic-shared``, ``async-shared``, ``async-realtime-shared``: the same with
+  ``--hybrid-share-descriptors`` (the learner builds its buffers from the tracker's
+  descriptors instead of describing every frame again); not run by default;
 - the paper's tracker only: ``sequential``, the baseline, one process doing the same work in a
   plain loop (read, crop, describe, associate, learn from the frame with the same descriptors,
   swap in the newest weights), with every core; ``async-stopped``, async mode with the learner
@@ -33,20 +37,23 @@ import argparse
 import json
 import os
 import re
+import shlex
 import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "PETS09-S2L1"
 _LEARNER_STOPPED = re.compile(r"stopped: version \d+, (\d+) batches")
-MODES = ("sequential", "no-learning", "deterministic", "async", "async-realtime",
-         "async-stopped")
+# "-shared": the same with --hybrid-share-descriptors (the learner takes the tracker's).
+MODES = ("sequential", "no-learning", "deterministic", "deterministic-shared", "async",
+         "async-shared", "async-realtime", "async-realtime-shared", "async-stopped")
 DEFAULT_MODES = {"hybrid": ("no-learning", "async", "async-realtime", "deterministic"),
                  "paper": ("sequential", "no-learning", "deterministic", "async",
                            "async-stopped")}
@@ -220,7 +227,8 @@ def run_async_stopped(seq: Path, out: Path, frames: list[str]) -> dict:
 
 
 def run_mode(mode: str, seq: Path, out: Path, max_frames: int | None,
-             tracker: str = "paper") -> dict:
+             tracker: str = "paper", extra: Sequence[str] = ()) -> dict:
+    """One run of ``mode``; ``extra``: more ``launch.py`` flags (not for the baselines)."""
     frames = ["--max-frames", str(max_frames)] if max_frames else []
     if mode == "sequential":
         return _worker("sequential", str(seq), str(max_frames or 0), "auto")
@@ -228,8 +236,10 @@ def run_mode(mode: str, seq: Path, out: Path, max_frames: int | None,
         return run_async_stopped(seq, out, frames)
     flags = {"no-learning": ["--no-learning"], "deterministic": [],
              "async": ["--mode", "async"],
-             "async-realtime": ["--mode", "async", "--realtime"]}[mode]
-    return run_launch(seq, out, frames, *flags, tracker=tracker)
+             "async-realtime": ["--mode", "async", "--realtime"]}[mode.removesuffix("-shared")]
+    if mode.endswith("-shared"):  # the learner builds its buffers from the tracker's descriptors
+        flags = [*flags, "--hybrid-share-descriptors"]
+    return run_launch(seq, out, frames, *flags, *extra, tracker=tracker)
 
 
 # --------------------------------------------------------------------------------------------
@@ -349,6 +359,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", choices=MODES, default=None,
                    help="default: " + "; ".join(f"{t}: {' '.join(m)}"
                                                 for t, m in DEFAULT_MODES.items()))
+    p.add_argument("--flags", default="",
+                   help="more launch.py flags for every mode's runs, one quoted string (e.g. "
+                        "\"--hybrid-swap-spread 8\")")
     p.add_argument("--no-quality", action="store_true",
                    help="skip the exact float32 runs the default path's quality is compared with")
     p.add_argument("--json", type=Path, help="write every figure here")
@@ -383,7 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in range(args.repeats):
         for mode in modes:
             t0 = time.perf_counter()
-            rep = run_mode(mode, seq, args.out / mode, args.max_frames, args.tracker)
+            rep = run_mode(mode, seq, args.out / mode, args.max_frames, args.tracker,
+                           shlex.split(args.flags))
             runs[mode].append(rep)
             print(f"  round {r + 1} {mode}: {rep['fps']:.2f} frames/s "
                   f"({time.perf_counter() - t0:.0f} s wall)", flush=True)

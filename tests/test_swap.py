@@ -70,6 +70,33 @@ def test_a_staged_swap_redescribes_everything_kept_then_and_since():
                                       np.tile(np.eye(DIM)[5], (len(track.memory), 1)))
 
 
+def test_an_async_swap_is_ready_with_only_the_last_frames_patches_left():
+    """Frames that come faster than the worker describes each hand it more: ready() does not
+    wait for the last frame's (which commit() then waits for), only for everything before."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
+    for f in range(1, 4):
+        frame(tr, f)
+    describer = FakeDescriber()
+    describer.release.set()
+    with ThreadPoolExecutor(1) as worker:
+        staged = StagedSwap(describer, tr, weights(5), 4, worker)
+        frame(tr, 4)
+        staged.handover()
+        worker.submit(lambda: None).result()  # the memory and frame 4's patches are described
+        describer.release.clear()
+        frame(tr, 5)
+        staged.handover()  # held in the worker
+        assert staged.ready()
+        frame(tr, 6)
+        staged.handover()
+        assert not staged.ready()  # frame 5's patches are not the last frame's any more
+        describer.release.set()
+        assert staged.commit()
+    assert describer.calls == [6, 2, 2, 2] and describer.active_k == 5
+
+
 def test_weights_already_in_use_stage_nothing():
     from concurrent.futures import ThreadPoolExecutor
 

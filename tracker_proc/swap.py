@@ -13,7 +13,10 @@ came, then each frame's new patches), so the descriptors do not depend on the wo
 - deterministic mode: a swap staged at frame *f* is put in use at frame *f* + ``spread``, the
   loop waiting there for whatever the worker has left, so the results stay a pure function of
   the inputs;
-- async mode: at the first frame boundary after the worker is done.
+- async mode: at the first frame boundary after the worker has described the memory and every
+  frame's patches but the last frame's, which the loop then waits for (a frame's patches, a
+  frame's describing at most). Waiting for the worker to be done with everything would never
+  end while frames come faster than it describes: each frame hands it more.
 """
 
 from __future__ import annotations
@@ -63,8 +66,10 @@ class StagedSwap:
             self.described += len(keys)
 
     def ready(self) -> bool:
-        """Whether the worker has described everything handed over."""
-        return all(job.done() for _, job in self._jobs)
+        """Whether the worker has described everything handed over but the last frame's
+        patches (the memory's first batch always: the one that would stall a frame)."""
+        jobs = [job for _, job in self._jobs]
+        return not jobs or (jobs[0].done() and all(job.done() for job in jobs[1:-1]))
 
     def commit(self) -> bool:
         """Wait for what the worker has left, put the descriptors in the tracker and the weights
