@@ -256,8 +256,10 @@ class Tracker:
 
         Parameters
         ----------
-        dets : ``(N, 4 | 5 | 6)`` ``x1, y1, x2, y2[, score[, class]]`` (scores are
-            probabilities; without them every detection counts as confident)
+        dets : ``(N, 4 | 5 | 6)`` ``x1, y1, x2, y2[, score[, class]]``: scores are
+            probabilities, or a detector's raw scores, which the hybrid tracker calibrates from
+            the first one outside ``[0, 1]`` on (:mod:`tracker_proc.trackers.scores`); without
+            them every detection counts as confident
         frame : ``H x W x 3`` uint8, BGR (``rgb=True``: RGB)
 
         Returns

@@ -38,9 +38,10 @@ class HybridConfig:
     ``--hybrid-*`` flag of the tracker and of ``launch.py``."""
 
     high_score: float = field(default=0.5, metadata={
-        "help": "detections scoring this or more are confident (ByteTrack's default); scores "
-                "outside [0, 1] count as unknown and confident, and all of a det file's do "
-                "when any but -1 lies outside"})
+        "help": "detections scoring this or more are confident (ByteTrack's default); -1 "
+                "counts as unknown and confident; raw scores (a det file with any other "
+                "outside [0, 1]) are calibrated into probabilities from the tracker's own "
+                "tracks"})
     low_score: float = field(default=0.1, metadata={
         "help": "weak detections, [low, high), may only continue a track, by overlap"})
     new_track_score: float = field(default=0.6, metadata={
@@ -89,7 +90,11 @@ class HybridConfig:
     interpolate: bool = field(default=True, metadata={
         "help": "report the frames a re-identified track coasted through (smoothed, else "
                 "linear), in the results file only: never used to associate"})
-    swap_spread: int = field(default=4, metadata={
+    report_min_s: float = field(default=1.0, metadata={
+        "help": "seconds of matches a track needs to be in the end-of-sequence results (the "
+                "paper erases tracks of under 12 patches); the online rows report every "
+                "confirmed track as it goes; 0: every confirmed track"})
+    swap_spread: int = field(default=8, metadata={
         "help": "frames a weight swap is spread over: the tracker's memory is re-described "
                 "under the new weights in the background and they are put in use this many "
                 "frames after they came (deterministic; async: as soon as that is done), so "
@@ -105,7 +110,7 @@ class HybridConfig:
     def __post_init__(self) -> None:
         """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""
         at_least = {"min_hits": 1, "memory": 1, "gate_window": 1, "max_lost_s": 0, "gate_k": 0,
-                    "swap_spread": 0}
+                    "swap_spread": 0, "report_min_s": 0}
         above_zero = ("gate_prior", "std_position", "std_velocity", "reference_fps")
         fractions = ("appearance_weight", "min_iou", "vouch_iou")
         for f in fields(self):

@@ -88,7 +88,8 @@ def test_update_returns_boxmot_rows_and_ids_that_count_objects(seq_dir):
     1, 2, ... in order of confirmation, the score and class of the detection each row
     names."""
     seen: set[int] = set()
-    with Tracker(learning=False, threads=1, precision="fp32") as t:
+    # 10 frames/s: the results keep tracks matched for a second (report_min_s), 10 frames.
+    with Tracker(learning=False, threads=1, precision="fp32", frame_rate=10) as t:
         for f, frame, dets in frames_and_dets(seq_dir, 25):
             dets = np.column_stack([dets, np.full(len(dets), 7.0)])  # a class column
             tracks = t.update(dets, frame)

@@ -60,7 +60,7 @@ def test_combined_cost_scales_each_term_at_its_gate():
 
 
 def test_tracks_are_confirmed_after_min_hits_and_only_confirmed_ones_are_reported():
-    tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
+    tr = HybridTracker(HybridConfig(report_min_s=0, min_hits=3), frame_rate=10)
     for f in range(1, 3):
         _frame(tr, f, [(0, 100 + 2 * f, 50)])
     assert tr.live[0].state == TENTATIVE
@@ -68,6 +68,19 @@ def test_tracks_are_confirmed_after_min_hits_and_only_confirmed_ones_are_reporte
     _frame(tr, 3, [(0, 106, 50)])
     assert tr.live[0].state == CONFIRMED
     assert [r[0] for r in tr.results()] == [1, 2, 3]  # its tentative frames count too
+
+
+def test_the_results_keep_the_tracks_matched_for_report_min_s():
+    """Seconds of matches, at the sequence's frame rate: a track confirmed but matched for less
+    is in the online rows, not in the end-of-sequence results."""
+    for report_min_s, reported in ((1.0, [1]), (0.5, [1, 2]), (0.0, [1, 2])):
+        tr = HybridTracker(HybridConfig(report_min_s=report_min_s), frame_rate=10)
+        online = []
+        for f in range(1, 13):  # object 0: 12 frames; object 1: frames 1-6, then gone
+            objects = [(0, 100 + 2 * f, 50)] + ([(1, 300 + 2 * f, 50)] if f <= 6 else [])
+            online += [i for i in _frame(tr, f, objects) if i]
+        assert set(online) == {1, 2}
+        assert sorted({r[1] for r in tr.results()}) == reported
 
 
 def test_ids_count_confirmed_tracks_and_online_rows_are_the_filtered_boxes():
@@ -92,7 +105,7 @@ def test_ids_count_confirmed_tracks_and_online_rows_are_the_filtered_boxes():
 
 
 def test_a_tentative_track_ends_at_its_first_miss():
-    tr = HybridTracker(HybridConfig(min_hits=3), frame_rate=10)
+    tr = HybridTracker(HybridConfig(report_min_s=0, min_hits=3), frame_rate=10)
     _frame(tr, 1, [(0, 100, 50)])
     _frame(tr, 2, [])
     assert tr.live == [] and tr.ended == []  # never reported, so nothing of it is kept
@@ -101,7 +114,8 @@ def test_a_tentative_track_ends_at_its_first_miss():
 def test_an_ended_track_lets_go_of_its_patches():
     """A remembered patch is a view into its frame's patch array: an ended track that kept it
     would keep the whole array, and the tracker would grow with every frame."""
-    tr = HybridTracker(HybridConfig(min_hits=1, max_lost_s=0.1), frame_rate=10)  # 1 frame
+    tr = HybridTracker(HybridConfig(report_min_s=0, min_hits=1, max_lost_s=0.1),
+                       frame_rate=10)  # coasts 1 frame
     _frame(tr, 1, [(0, 100, 50), (1, 300, 50)])
     assert len(tr.live[0].memory) == 1
     _frame(tr, 2, [(0, 100, 50)])
@@ -123,7 +137,7 @@ def test_confirmed_tracks_coast_max_lost_seconds_then_end():
 
 
 def test_an_occluded_track_coasts_on_its_velocity_and_is_reidentified():
-    tr = HybridTracker(HybridConfig(max_lost_s=1.0), frame_rate=10)
+    tr = HybridTracker(HybridConfig(report_min_s=0, max_lost_s=1.0), frame_rate=10)
     ids = [_frame(tr, f, [(0, 10 + 5 * f, 50), (1, 300, 50)]) for f in range(1, 9)]
     assert ids[2] == [1, 2]  # confirmed at their third match
     for f in range(9, 15):  # object 0 hidden for 6 frames, still walking
@@ -163,7 +177,8 @@ def test_fitted_noise_smooths_a_jittered_walk_closer_to_the_truth():
 
 @pytest.mark.parametrize("smooth", [True, False])
 def test_without_interpolation_only_matched_frames_are_reported(smooth):
-    tr = HybridTracker(HybridConfig(interpolate=False, smooth=smooth), frame_rate=10)
+    tr = HybridTracker(HybridConfig(report_min_s=0, interpolate=False, smooth=smooth),
+                       frame_rate=10)
     for f in [1, 2, 3, 4, 7, 8]:
         _frame(tr, f, [(0, 100, 50)])
         if f == 4:
@@ -178,7 +193,7 @@ def test_without_interpolation_only_matched_frames_are_reported(smooth):
 def test_a_frame_whose_update_was_stopped_is_not_reported(smooth, monkeypatch):
     """Ctrl-C inside update() (its Hungarian, say): the partial results are those of the frames
     it finished, though the motion state has already moved on."""
-    tr = HybridTracker(HybridConfig(smooth=smooth), frame_rate=30)
+    tr = HybridTracker(HybridConfig(report_min_s=0, smooth=smooth), frame_rate=30)
     for f in range(1, 6):
         _frame(tr, f, [(0, 100 + f, 50)])
 
@@ -194,7 +209,8 @@ def test_a_frame_whose_update_was_stopped_is_not_reported(smooth, monkeypatch):
 def test_a_stopped_update_reports_no_track_twice_and_none_it_confirmed(monkeypatch):
     """Stopped after ending a track but before the live list is replaced, the track is in both
     lists: reported once. A track confirmed by the stopped frame's match is not reported."""
-    tr = HybridTracker(HybridConfig(min_hits=3, max_lost_s=0.1), frame_rate=10)  # 1 frame
+    tr = HybridTracker(HybridConfig(report_min_s=0, min_hits=3, max_lost_s=0.1),
+                       frame_rate=10)  # coasts 1 frame
     for f in (1, 2):
         _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
     _frame(tr, 3, [(0, 100, 50)])  # confirms track 1; the other, tentative, ends

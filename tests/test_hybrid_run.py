@@ -88,15 +88,16 @@ def test_hybrid_keeps_the_identity_the_paper_tracker_breaks(occluded, tmp_path):
 
 
 def test_hybrid_learns_swaps_and_is_deterministic(occluded, tmp_path):
-    """Swaps are staged and put in use swap_spread (4) frames later, the memory re-described in
-    the background meanwhile, and two runs are byte for byte the same; with swap_spread 0 the
-    memory is re-described at the swap, before the frame the weights came at. (A lag of 2: at
-    the default 8 the first weights come too near the end of these 45 frames to be put in use.)"""
+    """Swaps are staged and put in use swap_spread (4 here) frames later, the memory
+    re-described in the background meanwhile, and two runs are byte for byte the same; with
+    swap_spread 0 the memory is re-described at the swap, before the frame the weights came
+    at. (A lag of 2 and a spread of 4: at the defaults, 8 and 8, the first weights come too
+    near the end of these 45 frames to be put in use.)"""
     seq, _ = occluded
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
         _run("--seq", str(seq), "--out", str(out), "--tracker", "hybrid", "--lag", "2",
-             launcher="launch")
+             "--hybrid-swap-spread", "4", launcher="launch")
     report = json.loads((outs[0] / f"{NAME}.run.json").read_text())
     swaps = [s for s in report["swaps"] if s["version"] > 0]
     assert swaps  # learned weights in use

@@ -277,8 +277,9 @@ def test_folder_of_sequences_runs_in_order_with_a_reset_between(tmp_path):
     for name, seed in (("SEQ-A", 1), ("SEQ-B", 2)):
         make_sequence(data, **{**SEQ_ARGS, "name": name, "seed": seed, "num_frames": 32})
     out = tmp_path / "out"
-    # A lag of 2: at the default 8, A's weights come too near its end to be put in use.
-    launch("--seq", str(data), "--out", str(out), "--lag", "2")
+    # A lag of 2 and swaps at once: at the defaults (8 and a swap staged 8 frames), A's weights
+    # come too near its end to be put in use.
+    launch("--seq", str(data), "--out", str(out), "--lag", "2", "--hybrid-swap-spread", "0")
     a = json.loads((out / "SEQ-A.run.json").read_text())
     b = json.loads((out / "SEQ-B.run.json").read_text())
     pretrained = state_digest(load_pretrained("alexnet3"))

@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 
 from tools.synth import make_sequence
-from tracker_proc.motformat import MotFormatError, load_detections, read_mot_file, write_results
+from tracker_proc.motformat import (
+    MotFormatError,
+    has_raw_scores,
+    load_detections,
+    read_mot_file,
+    write_results,
+)
 from tracker_proc.patches import box_pixels, crop_patches
 from tracker_proc.sources.folder import find_sequences, load_sequence
 
@@ -44,22 +50,20 @@ def test_load_sequence_and_unreadable_frame(tmp_path):
         find_sequences([tmp_path / "missing"])
 
 
-@pytest.mark.parametrize("scores,kept", [
-    (["0.9", "0.05", "-1", "1"], [0.9, 0.05, -1, 1]),  # probabilities, -1 meaning none
-    (["0.9", "0.05", "2.31", "-0.4"], [-1, -1, -1, -1]),  # raw scores: none of them used
-    (["-1", "-1", "-1", "-1"], [-1, -1, -1, -1]),
+@pytest.mark.parametrize("scores,raw", [
+    (["0.9", "0.05", "-1", "1"], False),  # probabilities, -1 meaning none
+    (["0.9", "0.05", "2.31", "-0.4"], True),  # raw scores, kept for the tracker to calibrate
+    (["-1", "-1", "-1", "-1"], False),
 ])
-def test_scores_are_used_only_as_probabilities(tmp_path, scores, kept):
+def test_scores_are_kept_and_raw_ones_noted(tmp_path, scores, raw):
     p = tmp_path / "det.txt"
     p.write_text("".join(f"{f},-1,1,1,10,10,{s},-1,-1,-1\n" for f, s in enumerate(scores, 1)))
     dets, skipped, notes = load_detections(p, None)
-    assert [dets[f][0, 4] for f in range(1, 5)] == kept and skipped == {}
-    if kept == [-1] * 4 and scores[0] != "-1":
-        assert notes == [f"{p}:3: score 2.31 is outside [0, 1] (2 such rows): the file's scores "
-                         "are not probabilities, so none is used (every detection counts as "
-                         "confident; rescale them to [0, 1] to use them)"]
-    else:
-        assert notes == []
+    assert [dets[f][0, 4] for f in range(1, 5)] == [float(s) for s in scores] and skipped == {}
+    assert has_raw_scores(dets) is raw
+    assert notes == ([f"{p}:3: score 2.31 is outside [0, 1] (2 such rows): the file's scores "
+                      "are not probabilities; the hybrid tracker calibrates them from its own "
+                      "tracks (run.json score_calibration)"] if raw else [])
 
 
 def test_write_results_is_sorted_and_formatted(tmp_path):

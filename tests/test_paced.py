@@ -47,7 +47,7 @@ def test_pace_needs_a_frame_rate():
 def test_the_hybrid_tracker_coasts_through_skipped_frames():
     """A walk at 4 px a frame, frames 6-8 skipped: the motion model predicts three frames on
     (not one), so the track is matched at frame 9, and its results fill the skipped frames."""
-    tr = HybridTracker(HybridConfig(), frame_rate=10)
+    tr = HybridTracker(HybridConfig(report_min_s=0), frame_rate=10)
     d = np.eye(8, dtype=np.float32)[:1]
     patch = np.zeros((1, 2, 2, 3), np.uint8)
     for f in [1, 2, 3, 4, 5, 9, 10]:

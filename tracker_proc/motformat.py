@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from shared.files import atomic_write
+from tracker_proc.trackers.scores import scores_are_raw
 
 
 class MotFormatError(ValueError):
@@ -117,7 +118,7 @@ def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length:
                     skipped: dict[str, int], notes: list[str]) -> np.ndarray:
     """Leave out the rows no frame can use, counted in ``skipped`` and noted once per kind
     (naming the first line); note rows out of frame order (they are sorted, not refused) and
-    scores that are not probabilities (:func:`_unscored_unless_probabilities`). ``length``
+    scores that are not probabilities (:func:`_note_raw_scores`). ``length``
     None: no check of rows beyond the end."""
     if len(rows) > 1 and (back := np.flatnonzero(np.diff(rows[:, 0]) < 0)).size:
         i = back[0] + 1
@@ -137,27 +138,32 @@ def _vet_detections(det_path: Path, rows: np.ndarray, lines: np.ndarray, length:
             notes.append(f"{det_path}:{lines[i]}: {what(rows[i])}: {skipped[key]} such rows "
                          f"skipped (run.json {key})")
             rows, lines = rows[~bad], lines[~bad]
-    return _unscored_unless_probabilities(det_path, rows, lines, notes)
+    _note_raw_scores(det_path, rows, lines, notes)
+    return rows
 
 
-def _unscored_unless_probabilities(det_path: Path, rows: np.ndarray, lines: np.ndarray,
-                                   notes: list[str]) -> np.ndarray:
-    """The file's scores, or -1 (MOTChallenge's "no score") for all of them where any score
-    other than -1 lies outside ``[0, 1]``.
+def _note_raw_scores(det_path: Path, rows: np.ndarray, lines: np.ndarray,
+                     notes: list[str]) -> None:
+    """Note a file whose scores are not probabilities: any other than -1 (MOTChallenge's "no
+    score") outside ``[0, 1]``.
 
     Thresholds such as the hybrid tracker's confident 0.5 only mean something for a probability.
     Raw detector scores (DPM's SVM margins, ACF's boosted sums) share no scale with it, and
     taking the few that happen to fall in ``[0, 1]`` as probabilities would drop or demote
-    detections by accident; such a file is treated as a detector without scores instead.
+    detections by accident: the whole file's scores are raw (:func:`has_raw_scores`), and the
+    hybrid tracker calibrates them (:mod:`tracker_proc.trackers.scores`).
     """
     s = rows[:, 6]
     odd = (s != -1) & ((s < 0) | (s > 1))
-    if not odd.any():
-        return rows
-    i = int(np.flatnonzero(odd)[0])
-    notes.append(f"{det_path}:{lines[i]}: score {s[i]:g} is outside [0, 1] ({int(odd.sum())} "
-                 "such rows): the file's scores are not probabilities, so none is used (every "
-                 "detection counts as confident; rescale them to [0, 1] to use them)")
-    rows = rows.copy()
-    rows[:, 6] = -1.0
-    return rows
+    if odd.any():
+        i = int(np.flatnonzero(odd)[0])
+        notes.append(f"{det_path}:{lines[i]}: score {s[i]:g} is outside [0, 1] "
+                     f"({int(odd.sum())} such rows): the file's scores are not probabilities; "
+                     "the hybrid tracker calibrates them from its own tracks (run.json "
+                     "score_calibration)")
+
+
+def has_raw_scores(detections: dict[int, np.ndarray]) -> bool:
+    """Whether the scores of a detections file (:func:`load_detections`'s rows by frame) are
+    raw values rather than probabilities (:func:`_note_raw_scores`)."""
+    return any(scores_are_raw(rows[:, 4]) for rows in detections.values())

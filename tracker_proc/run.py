@@ -98,6 +98,9 @@ class SequenceReport:
     # fitted to (process_scale, measurement_scale; tracker_proc.trackers.noise_fit), 1 and 1
     # when not fitted; None when nothing was smoothed.
     smoothing_noise: dict | None = None
+    # The hybrid tracker's calibration of raw detection scores (tracker_proc.trackers.scores):
+    # its labels and fit; None when the scores were probabilities (or no score).
+    score_calibration: dict | None = None
 
 
 def _warn(line: str) -> None:
@@ -139,15 +142,18 @@ class SequenceRun:
     link : the learner, or None to track with the pretrained weights
     sinks : get every frame (:class:`~tracker_proc.sinks.Sink`)
     skipped : detection rows the source left out, by reason (``run.json``)
+    raw_scores : the detector's scores are not probabilities (the hybrid tracker calibrates
+        them); None: the tracker tells from the scores it sees
     """
 
     def __init__(self, name: str, describer: HotSwapDescriber, *,
                  config: TrackerConfig | HybridConfig | None = None, frame_rate: float = 30.0,
                  link: LearnerLink | None = None, sinks: Seq[Sink] = (),
-                 skipped: dict[str, int] | None = None) -> None:
+                 skipped: dict[str, int] | None = None, raw_scores: bool | None = None,
+                 ) -> None:
         self.describer, self.link, self.sinks = describer, link, list(sinks)
         self.patch_size = arch_spec(describer.arch).patch_size
-        self.tracker = make_tracker(config, frame_rate)
+        self.tracker = make_tracker(config, frame_rate, raw_scores)
         skipped = skipped or {}
         self.report = SequenceReport(sequence=name, tracker=tracker_name(config),
                                      precision=describer.precision,
@@ -309,6 +315,7 @@ class SequenceRun:
         rows = self.tracker.results(final)
         self.report.results_s = time.perf_counter() - began
         self.report.smoothing_noise = self.tracker.smoothing_noise
+        self.report.score_calibration = self.tracker.score_calibration
         self.report.tracks = len({r[1] for r in rows})
         return rows
 
@@ -409,7 +416,8 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     online = OnlineRows(out_dir / f"{seq.name}.online.txt")
     run = SequenceRun(seq.name, describer, config=config, frame_rate=seq.info.frame_rate,
-                      link=link, sinks=[online, *sinks], skipped=seq.skipped)
+                      link=link, sinks=[online, *sinks], skipped=seq.skipped,
+                      raw_scores=seq.raw_scores)
     report, watch = run.report, run.watch
     report.online = str(online.path)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)

@@ -42,6 +42,8 @@ class Source(Protocol):
     detects : a built-in detector runs on its frames (timed as a stage of its own)
     random_access : frames may be read in any order (a folder; a video reads in order only)
     skipped, notes : detection rows left out when it was opened, by reason, and its warnings
+    raw_scores : its detections' scores are not probabilities (the hybrid tracker calibrates
+        them)
     """
 
     name: str
@@ -55,6 +57,7 @@ class Source(Protocol):
     random_access: bool
     skipped: dict[str, int]
     notes: list[str]
+    raw_scores: bool
 
     def read_frame(self, frame: int) -> np.ndarray | None:
         """Frame ``frame`` as an RGB uint8 image, or None when the stream has ended."""

@@ -17,7 +17,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tracker_proc.motformat import MotFormatError, load_detections, read_mot_file
+from tracker_proc.motformat import (
+    MotFormatError,
+    has_raw_scores,
+    load_detections,
+    read_mot_file,
+)
 from tracker_proc.sources import SequenceInfo
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp")
@@ -44,6 +49,9 @@ class Sequence:
         height; ``rows_beyond_end``: a frame after the last image).
     notes : list[str]
         One line per kind of input fault tolerated, naming the file and the first line at fault.
+    raw_scores : bool
+        ``det.txt``'s scores are not probabilities
+        (:func:`~tracker_proc.motformat.has_raw_scores`).
     """
 
     root: Path
@@ -53,6 +61,7 @@ class Sequence:
     skipped: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     gt: np.ndarray | None = field(default=None, repr=False)
+    raw_scores: bool = False
     _size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) of frame 1
     live = False  # a folder ends at its last image
     detects = False  # its detections are read, not computed
@@ -242,5 +251,5 @@ def load_sequence(root: str | os.PathLike) -> Sequence:
     gt = root / "gt" / "gt.txt"
     gt_path = gt if gt.is_file() else None
     return Sequence(root=root, info=info, detections=detections, gt_path=gt_path,
-                    skipped=skipped, notes=notes,
+                    skipped=skipped, notes=notes, raw_scores=has_raw_scores(detections),
                     gt=read_mot_file(gt_path) if gt_path else None)

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tracker_proc.motformat import MotFormatError, read_mot_file
+from tracker_proc.motformat import MotFormatError, has_raw_scores, read_mot_file
 from tracker_proc.sources import SequenceInfo
 from tracker_proc.sources.detectors import Detector
 
@@ -45,6 +45,8 @@ class VideoSequence:
     live : True for a camera: its length is unknown, and Ctrl-C ends it like the end of a file
     detects : True when a detector runs (its time is a stage of its own)
     random_access : False: decoded in order only
+    raw_scores : the ``--det`` file's scores are not probabilities
+        (:func:`~tracker_proc.motformat.has_raw_scores`); a built-in detector's are
     """
 
     random_access = False
@@ -78,6 +80,7 @@ class VideoSequence:
         self.gt_path = gt_path
         self.gt = gt if gt is not None or gt_path is None else read_mot_file(gt_path)
         self.skipped, self.notes = dict(skipped or {}), list(notes or [])
+        self.raw_scores = detections is not None and has_raw_scores(detections)
         self._next = 1
         self._image: np.ndarray | None = None
 

@@ -99,6 +99,11 @@ class OnlineTracker(Protocol):
         """How the last :meth:`results` were smoothed (``run.json``), or None if not."""
         ...
 
+    @property
+    def score_calibration(self) -> dict | None:
+        """How raw detection scores were turned into probabilities (``run.json``), or None."""
+        ...
+
 
 def redescribe(tracker: OnlineTracker, describe: Callable[[np.ndarray], np.ndarray]) -> None:
     """Re-describe everything ``tracker`` keeps with ``describe``, in one call (after a weight
@@ -116,14 +121,14 @@ def shares_descriptors(config: TrackerConfig | HybridConfig | None) -> bool:
 
 
 def make_tracker(config: TrackerConfig | HybridConfig | None, frame_rate: float,
-                 ) -> OnlineTracker:
+                 raw_scores: bool | None = None) -> OnlineTracker:
     """The tracker a config is for: the paper's (:class:`~shared.config.TrackerConfig`) or the
     hybrid one (:class:`~shared.config.HybridConfig`, the default), which needs the sequence's
-    frame rate."""
+    frame rate and whether its scores are probabilities (``raw_scores``; None: it tells)."""
     if isinstance(config, TrackerConfig):
         from tracker_proc.trackers.paper import PaperTracker
 
         return PaperTracker(config)
     from tracker_proc.trackers.hybrid import HybridTracker
 
-    return HybridTracker(config, frame_rate)
+    return HybridTracker(config, frame_rate, raw_scores)

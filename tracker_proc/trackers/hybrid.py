@@ -14,10 +14,10 @@ Per frame, after every track's Kalman prediction:
    to ``max_lost_s`` seconds, in which stage 1 can re-identify them. Confident detections left
    start tentative tracks, confirmed after ``min_hits`` matches in a row.
 
-Detection scores outside ``[0, 1]`` (such as MOTChallenge's ``-1``) count as unknown and
-confident, so detectors without scores need no flag; a detections file with any other score
-outside ``[0, 1]`` has all its scores read as unknown
-(:func:`tracker_proc.motformat.load_detections`).
+A score of ``-1`` (MOTChallenge's "no score") counts as unknown and confident, so detectors
+without scores need no flag. Scores that are not probabilities (any other outside ``[0, 1]``:
+a detections file is checked as a whole, else from the first such score on) are calibrated
+into probabilities from the tracker's own decisions (:mod:`tracker_proc.trackers.scores`).
 
 A track takes its id when it is confirmed (:mod:`tracker_proc.trackers`); the online rows are
 the confirmed tracks matched in the frame, with the Kalman filter's box after the match
@@ -49,6 +49,7 @@ from tracker_proc.trackers.kalman import (
     xywh_to_cxcywh,
 )
 from tracker_proc.trackers.noise_fit import fit_noise
+from tracker_proc.trackers.scores import EVIDENCE_S, ScoreCalibration, scores_are_raw
 
 TENTATIVE, CONFIRMED = "tentative", "confirmed"
 _INFEASIBLE = 1e6
@@ -85,6 +86,9 @@ class HybridTrack:
     frames, boxes : list
         Frames the track was matched in and the detected ``x, y, w, h`` box there (what the
         results are computed from when the sequence ends).
+    unlabelled : list
+        Raw scores of its detections not labelled yet: objects once it has enough matches,
+        not if it ends first (raw scores only; :mod:`~tracker_proc.trackers.scores`).
     """
 
     mean: np.ndarray
@@ -97,6 +101,7 @@ class HybridTrack:
     misses: int = 0
     frames: list[int] = field(default_factory=list)
     boxes: list[np.ndarray] = field(default_factory=list)
+    unlabelled: list[float] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -139,9 +144,13 @@ class HybridTracker:
     config : HybridConfig
     frame_rate : float
         Of the sequence; converts the seconds of ``max_lost_s`` into frames.
+    raw_scores : bool or None
+        Whether the detector's scores are raw values to calibrate (True) or probabilities
+        (False); None: probabilities until a score other than -1 falls outside ``[0, 1]``.
     """
 
-    def __init__(self, config: HybridConfig | None = None, frame_rate: float = 30.0) -> None:
+    def __init__(self, config: HybridConfig | None = None, frame_rate: float = 30.0,
+                 raw_scores: bool | None = None) -> None:
         self.config = c = config or HybridConfig()
         self.motion = ConstantVelocity(c.std_position, c.std_velocity,
                                        c.reference_fps / frame_rate)
@@ -155,6 +164,10 @@ class HybridTracker:
         self._next_id = 1
         self._keys = itertools.count(1)  # of remembered patches (kept)
         self._done = 0  # the last frame update() finished: an interrupted one is not reported
+        self.raw_scores = raw_scores
+        self.calibration = ScoreCalibration()
+        self.evidence_hits = max(c.min_hits, round(EVIDENCE_S * frame_rate))
+        self.report_min_hits = max(1, round(c.report_min_s * frame_rate))
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -169,7 +182,10 @@ class HybridTracker:
         c = self.config
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         n = len(boxes)
-        scores = np.full(n, -1.0) if scores is None else np.asarray(scores, dtype=np.float64)
+        raw = np.full(n, -1.0) if scores is None else np.asarray(scores, dtype=np.float64)
+        if self.raw_scores is None and scores_are_raw(raw):
+            self.raw_scores = True
+        scores = self.calibration.probability(raw) if self.raw_scores else raw
         # Frames skipped since the last update (a paced source) are coasted through.
         elapsed = max(1, frame - self._done)
         self._predict(elapsed)
@@ -219,6 +235,8 @@ class HybridTracker:
             # Weak detections place the box but do not enter the appearance memory.
             self._hit(track, frame, boxes[d], descriptors[d], patches[d],
                       remember=d not in weak_set)
+            if self.raw_scores:
+                self._label(track, raw[d])
             if track.state != CONFIRMED:
                 continue
             ids[d] = track.track_id
@@ -229,10 +247,23 @@ class HybridTracker:
         self._done = frame
         return frame_tracks(n, online, ids, costs, labels if c.label_tracks else None)
 
+    def _label(self, track: HybridTrack, raw: float) -> None:
+        """Self-label a raw score (:mod:`~tracker_proc.trackers.scores`): an object once its
+        track has ``evidence_hits`` matches, with the scores it gathered before."""
+        track.unlabelled.append(raw)
+        if track.hits >= self.evidence_hits:
+            for r in track.unlabelled:
+                self.calibration.label(r, True)
+            track.unlabelled.clear()
+
     def _end(self, track: HybridTrack) -> None:
         """Keep a confirmed track for the results only, without its patches (the tracker's
         memory would otherwise grow with every frame's patches); an unconfirmed one is never
-        reported, so nothing of it is kept."""
+        reported, so nothing of it is kept. The raw scores of a track that ended short of
+        ``evidence_hits`` are labelled: not objects."""
+        for r in track.unlabelled:
+            self.calibration.label(r, False)
+        track.unlabelled.clear()
         if track.state == CONFIRMED:
             track.memory.clear()
             self.ended.append(track)
@@ -348,6 +379,12 @@ class HybridTracker:
         return None if m is None else {"process_scale": m.process_scale,
                                        "measurement_scale": m.measurement_scale}
 
+    @property
+    def score_calibration(self) -> dict | None:
+        """How raw scores were calibrated (:meth:`ScoreCalibration.state`), or None when the
+        scores were probabilities."""
+        return self.calibration.state() if self.raw_scores else None
+
     def results(self, final: bool = True) -> list[Row]:
         """MOT result rows ``(frame, id, x, y, w, h)`` of the tracks that were confirmed.
 
@@ -358,7 +395,9 @@ class HybridTracker:
         c = self.config
         reported = [(t.track_id, *self._matches(t)) for t in self.tracks()
                     if t.confirmed_at <= self._done]
-        reported = [r for r in reported if r[1]]
+        # A track needs its evidence to be reported: matches enough (report_min_s), as the
+        # paper erases tracks of under 12 patches.
+        reported = [r for r in reported if r[1] and len(r[1]) >= self.report_min_hits]
         measured = [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported]
         model = self.motion
         if final and c.smooth and c.fit_noise and reported:

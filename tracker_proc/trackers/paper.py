@@ -77,6 +77,7 @@ class PaperTracker:
     """
 
     smoothing_noise = None  # its results are the detections' own boxes
+    score_calibration = None  # its rules use no score
     swap_spread = 0  # the paper's rule: re-described at once (one patch a track)
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
