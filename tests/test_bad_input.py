@@ -342,7 +342,9 @@ def test_a_stop_during_the_noise_fit_keeps_the_rows_smoothed_without_it(assets, 
     with pytest.raises(KeyboardInterrupt):
         run.track_sequence(load_sequence(assets["seq"]),
                            HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path,
-                           progress=False, sinks=[sink], config=HybridConfig())
+                           progress=False, sinks=[sink],
+                           # every confirmed track: these are under a second (report_min_s)
+                           config=HybridConfig(report_min_s=0))
     partial = tmp_path / f"{NAME}.partial.txt"
     assert rows_of(partial) and sink.closed == [None]
     assert not (tmp_path / f"{NAME}.txt").exists()
@@ -350,5 +352,5 @@ def test_a_stop_during_the_noise_fit_keeps_the_rows_smoothed_without_it(assets, 
     monkeypatch.undo()
     run.track_sequence(load_sequence(assets["seq"]),
                        HotSwapDescriber("alexnet3", _state("alexnet3")), tmp_path / "plain",
-                       progress=False, config=HybridConfig(fit_noise=False))
+                       progress=False, config=HybridConfig(fit_noise=False, report_min_s=0))
     assert rows_of(partial) == rows_of(tmp_path / "plain" / f"{NAME}.txt")

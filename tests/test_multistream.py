@@ -99,6 +99,8 @@ def test_two_trackers_share_one_learner(short_dir, pretrained_digest):
             cmd = [sys.executable, "-m", "tracker_proc", "--seq", str(data / spec["name"]),
                    "--out", str(out), "--endpoint", endpoint, "--stream", stream,
                    "--mode", "deterministic", "--threads", "1",
+                   # swaps at once: staged 8 frames, the 36 frames' weights may come too late
+                   "--hybrid-swap-spread", "0",
                    "--record", str(short_dir / f"{stream}.rec")]
             trackers[stream] = subprocess.Popen(cmd, cwd=ROOT, env=env(),
                                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -139,7 +139,8 @@ def test_a_tracker_stopped_while_waiting_for_seq_done_keeps_its_results(tmp_path
     proc = subprocess.Popen(
         [sys.executable, "-m", "tracker_proc", "--seq", str(seq), "--out", str(out),
          "--endpoint", endpoint, "--weights", str(weights), "--threads", "1",
-         "--precision", "fp32", "--device", "cpu", "--learner-timeout", "120"],
+         "--precision", "fp32", "--device", "cpu", "--learner-timeout", "120",
+         "--hybrid-report-min-s", "0"],  # 20 frames at 30 frames/s: every track is shorter
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE, text=True)
     try:

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from shared.config import HybridConfig
 from shared.weights import load_pretrained
 from tools.render_video import render_sequence
 from tools.synth import make_sequence
@@ -164,7 +165,9 @@ def test_a_live_source_stops_on_ctrl_c_with_results(synth, tmp_path):
     seq.read_frame = interrupted
     seq.live = True
     describer = HotSwapDescriber("alexnet3", load_pretrained("alexnet3", log=lambda _m: None))
-    report = track_sequence(seq, describer, tmp_path, progress=False)
+    # Every confirmed track reported: 14 frames at 30 frames/s are under report_min_s.
+    report = track_sequence(seq, describer, tmp_path, progress=False,
+                            config=HybridConfig(report_min_s=0))
     assert report.frames == 14
     rows = read_mot_file(tmp_path / f"{seq.name}.txt")
     assert len(rows) and rows[:, 0].max() <= 14
