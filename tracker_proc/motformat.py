@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from shared.files import atomic_write
-from tracker_proc.trackers.scores import scores_are_raw
+from tracker_proc.trackers.scores import raw_score_mask, scores_are_raw
 
 
 class MotFormatError(ValueError):
@@ -153,11 +153,10 @@ def _note_raw_scores(det_path: Path, rows: np.ndarray, lines: np.ndarray,
     detections by accident: the whole file's scores are raw (:func:`has_raw_scores`), and the
     hybrid tracker calibrates them (:mod:`tracker_proc.trackers.scores`).
     """
-    s = rows[:, 6]
-    odd = (s != -1) & ((s < 0) | (s > 1))
+    odd = raw_score_mask(rows[:, 6])
     if odd.any():
         i = int(np.flatnonzero(odd)[0])
-        notes.append(f"{det_path}:{lines[i]}: score {s[i]:g} is outside [0, 1] "
+        notes.append(f"{det_path}:{lines[i]}: score {rows[i, 6]:g} is outside [0, 1] "
                      f"({int(odd.sum())} such rows): the file's scores are not probabilities; "
                      "the hybrid tracker calibrates them from its own tracks (run.json "
                      "score_calibration)")

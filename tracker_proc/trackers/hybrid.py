@@ -397,7 +397,7 @@ class HybridTracker:
                     if t.confirmed_at <= self._done]
         # A track needs its evidence to be reported: matches enough (report_min_s), as the
         # paper erases tracks of under 12 patches.
-        reported = [r for r in reported if r[1] and len(r[1]) >= self.report_min_hits]
+        reported = [r for r in reported if len(r[1]) >= self.report_min_hits]
         measured = [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported]
         model = self.motion
         if final and c.smooth and c.fit_noise and reported:

@@ -33,11 +33,17 @@ UNKNOWN = -1.0
 EVIDENCE_S = 1.0
 
 
-def scores_are_raw(scores: np.ndarray) -> bool:
-    """Whether any score other than -1 (MOTChallenge's "no score") lies outside ``[0, 1]``: then
-    none of them is a probability, not even those that happen to fall inside."""
+def raw_score_mask(scores: np.ndarray) -> np.ndarray:
+    """Which scores cannot be probabilities: any other than -1 (MOTChallenge's "no score")
+    outside ``[0, 1]``."""
     s = np.asarray(scores, dtype=np.float64)
-    return bool(((s != UNKNOWN) & ((s < 0) | (s > 1))).any())
+    return (s != UNKNOWN) & ((s < 0) | (s > 1))
+
+
+def scores_are_raw(scores: np.ndarray) -> bool:
+    """Whether any score cannot be a probability (:func:`raw_score_mask`): then none of them
+    is one, not even those that happen to fall inside ``[0, 1]``."""
+    return bool(raw_score_mask(scores).any())
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, *, ridge: float = 1e-3,
