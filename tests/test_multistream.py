@@ -274,7 +274,8 @@ def test_a_killed_async_stream_is_released_and_the_other_unaffected(short_dir):
     assert learner_rc == 0, log[-3000:]
     check_summary(short_dir, "cam-0", log)
     assert "stream 'cam-1': its connection closed" in log
-    assert f"cam-1/{ASYNC_SEQS['cam-1']['name']}:" not in log  # killed before its seq_end
+    # killed before its seq_end: no sequence line (other lines may name it, e.g. a reset ignored)
+    assert not re.search(rf"cam-1/{ASYNC_SEQS['cam-1']['name']}: \d+ frames, ", log), log[-3000:]
     assert late_messages(log) == 0, log[-3000:]
 
 
