@@ -85,7 +85,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--learner-fault", default="", help=argparse.SUPPRESS)
     p.add_argument("--replay", metavar="FILE",
                    help="instead of running, replay a recording against a fresh learner and a "
-                        "fresh tracker; exit 0 only on an exact match (see tools/replay.py)")
+                        "fresh tracker; exit 0 only on an exact match (python -m "
+                        "delta_tracking.replay --help)")
     add_video_args(p)
     add_output_args(p)
     args = p.parse_args(argv)

@@ -9,10 +9,20 @@ that answers with the recorded messages; every message the tracker sends must be
 to the recorded one, and its results files must have the recorded digests. This needs a
 recording of a deterministic-mode run (in async mode the tracker's behaviour depends on timing).
 
+``--what-if FLAGS``: the tracker side again, with tracker flags changed (another association
+rule, say), its results kept in ``--out``. The learner's answers depend only on the messages it
+receives, so while every message the changed tracker sends is still byte-identical to the
+recorded one, the recorded answers are exactly what the learner would have sent, and the
+results are exactly those of a live run with these flags, at the speed of a run without
+learning. That holds for rules that decide association only (the learner is told nothing of
+it unless ``--hybrid-label-tracks`` or ``--hybrid-share-descriptors``); at the first message
+that differs the replay stops, as a live run is then needed.
+
 Exit status 0 only on an exact match; otherwise a report of the first divergence::
 
     delta-track --replay RUN.rec [--seq DIR ...]
     python -m delta_tracking.replay RUN.rec [--side learner|tracker|both] [--seq DIR ...]
+    python -m delta_tracking.replay RUN.rec --what-if="--hybrid-gate-k 2" --out DIR
 
 The replay starts the processes as subprocesses and imports neither of their packages.
 """
@@ -21,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -173,8 +184,12 @@ def replay_learner(path: str, timeout: float = 600.0, log=print) -> int:
 
 
 def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float = 600.0,
-                   log=print) -> int:
-    """Re-run the tracker against the recorded learner; returns messages checked."""
+                   log=print, flags: list[str] | None = None, out: str | None = None) -> int:
+    """Re-run the tracker against the recorded learner; returns messages checked.
+
+    With ``flags`` (the what-if replay, module doc), they are added to the recorded tracker
+    command and its results go to ``out``, not compared with the recorded ones; the messages
+    the tracker sends still must be byte-identical."""
     header, requests, replies, results = _load(path)
     groups = group_replies(requests, replies)
     argv = header.get("meta", {}).get("tracker")
@@ -185,12 +200,14 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
     ctx = zmq.Context()
     with tempfile.TemporaryDirectory(prefix="delta-replay-") as tmp:
         endpoint = f"ipc://{tmp}/learner.sock"
-        out = Path(tmp) / "out"
-        cmd = _replace(_replace(_replace(argv, "--endpoint", [endpoint]), "--out", [str(out)]),
-                       "--record", None)
+        out_dir = Path(out) if out else Path(tmp) / "out"
+        cmd = _replace(_replace(_replace(argv, "--endpoint", [endpoint]),
+                                "--out", [str(out_dir)]), "--record", None)
         cmd = _replace(cmd, "--record-meta", None)
         if seq_dirs:
             cmd = _replace(cmd, "--seq", seq_dirs)
+        # Appended: argparse takes the last value of a flag given twice.
+        cmd += flags or []
         sock = ctx.socket(zmq.ROUTER)
         sock.setsockopt(zmq.LINGER, 0)
         sock.bind(endpoint)
@@ -214,8 +231,12 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
                 proc.kill()
             sock.close()
             ctx.term()
+        if flags is not None:
+            log(f"what-if replay: {checked} tracker messages byte-identical, so the results in "
+                f"{out_dir} are exactly a live run's with {' '.join(flags)}")
+            return checked
         for rec in results:
-            name = out / f"{rec.seq}.txt"
+            name = out_dir / f"{rec.seq}.txt"
             digest = hashlib.sha256(name.read_bytes()).hexdigest() if name.exists() else "missing"
             if digest != rec.parts[0].decode():
                 raise Divergence(f"results of {rec.seq!r} differ: recorded sha256 "
@@ -256,7 +277,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seq", nargs="+", help="where the recorded sequences are now, if moved")
     p.add_argument("--timeout", type=float, default=600.0,
                    help="seconds to wait for any one message")
+    p.add_argument("--what-if", metavar="FLAGS",
+                   help="tracker side only, with these tracker flags added (one string: "
+                        "--what-if='--hybrid-gate-k 2'): "
+                        "exactly a live run's results with them, while the tracker's messages "
+                        "stay byte-identical (module doc); needs --out")
+    p.add_argument("--out", metavar="DIR", help="where the --what-if run's results go")
     args = p.parse_args(argv)
+    if args.what_if is not None:
+        if not args.out:
+            p.error("--what-if needs --out DIR")
+        try:
+            if note := platform_note(read_header(args.recording)):
+                print(f"replay: note: {note}", file=sys.stderr)
+            replay_tracker(args.recording, args.seq, args.timeout,
+                           flags=shlex.split(args.what_if), out=args.out)
+        except Divergence as exc:
+            print(f"what-if replay FAILED: {exc}; the learner could have answered otherwise "
+                  f"from there, so these flags need a live run", file=sys.stderr)
+            return 1
+        except RecordingError as exc:
+            print(f"what-if replay FAILED: {exc}", file=sys.stderr)
+            return 1
+        return 0
     note = None
     try:
         note = platform_note(read_header(args.recording))

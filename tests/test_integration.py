@@ -164,6 +164,33 @@ def test_corrupted_recording_reports_first_divergence(recorded_run, tmp_path):
     assert "digest: recorded '000000" in proc.stderr
 
 
+WHAT_IF = "--no-hybrid-smooth --hybrid-min-hits 1"  # a rule and the boxes reported
+
+
+def test_what_if_replay_gives_a_live_runs_results_with_other_tracker_flags(seq_dir, tmp_path):
+    """The learner's answers depend only on what it receives, so a tracker whose messages stay
+    byte-identical under changed flags gets exactly the answers a live learner would give."""
+    rec, live, what_if = tmp_path / "rec", tmp_path / "live", tmp_path / "what_if"
+    launch("--seq", str(seq_dir), "--out", str(rec), "--record", str(rec / "run.rec"),
+           "--precision", "fp32")
+    launch("--seq", str(seq_dir), "--out", str(live), "--precision", "fp32", *WHAT_IF.split())
+    name = f"{SEQ_ARGS['name']}.txt"
+    assert (live / name).read_bytes() != (rec / name).read_bytes()  # the flags change rows
+    proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(rec / "run.rec"),
+                           f"--what-if={WHAT_IF}", "--out", str(what_if)],
+                          env=env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "tracker messages byte-identical" in proc.stdout
+    assert (what_if / name).read_bytes() == (live / name).read_bytes()
+    assert run_json(what_if)["learner"] == run_json(live)["learner"]
+    # A flag that changes what the learner is told cannot be answered from the recording.
+    proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(rec / "run.rec"),
+                           "--what-if=--hybrid-label-tracks", "--out", str(tmp_path / "no")],
+                          env=env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1
+    assert "first divergence at record" in proc.stderr and "labels" in proc.stderr
+
+
 def summaries(rec: Path) -> tuple[dict, dict]:
     """The recording's float platform and the golden summary of its every message."""
     header, records = read_recording(rec)
