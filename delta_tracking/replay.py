@@ -35,6 +35,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import msgpack
@@ -57,6 +58,10 @@ _CLOSES = {"hello": {"welcome"}, "seq_start": {"ack"}, "frame": {"ack"}, "seq_en
 
 class Divergence(Exception):
     """The replay did not reproduce the recording; the message says where."""
+
+
+class TrackerExited(Divergence):
+    """The replayed tracker exited before it had sent what the recording holds, or failed."""
 
 
 def message_type(parts: list[bytes]) -> str:
@@ -183,6 +188,18 @@ def replay_learner(path: str, timeout: float = 600.0, log=print) -> int:
     return checked
 
 
+def _poll_while_alive(sock: zmq.Socket, proc: subprocess.Popen, timeout: float) -> bool:
+    """Whether a message came within ``timeout`` seconds; gives up as soon as ``proc`` has
+    exited with nothing left to read (a tracker refusing its flags exits at once)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if sock.poll(200):
+            return True
+        if proc.poll() is not None:
+            return bool(sock.poll(200))
+    return False
+
+
 def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float = 600.0,
                    log=print, flags: list[str] | None = None, out: str | None = None) -> int:
     """Re-run the tracker against the recorded learner; returns messages checked.
@@ -215,7 +232,10 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
         checked = 0
         try:
             for want, group in zip(requests, groups, strict=True):
-                if not sock.poll(int(timeout * 1000)):
+                if not _poll_while_alive(sock, proc, timeout):
+                    if proc.poll() is not None:
+                        raise TrackerExited(f"the replayed tracker exited with status "
+                                            f"{proc.returncode} before {_where(want)}")
                     raise _differs("the tracker", want, None)
                 ident, *got = sock.recv_multipart(copy=False)
                 if fingerprint(got) != want.fingerprint():
@@ -225,7 +245,7 @@ def replay_tracker(path: str, seq_dirs: list[str] | None = None, timeout: float 
                     sock.send_multipart([ident.bytes, *rep.parts])
             rc = proc.wait(timeout)
             if rc != 0:
-                raise Divergence(f"the replayed tracker exited with status {rc}")
+                raise TrackerExited(f"the replayed tracker exited with status {rc}")
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -292,12 +312,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"replay: note: {note}", file=sys.stderr)
             replay_tracker(args.recording, args.seq, args.timeout,
                            flags=shlex.split(args.what_if), out=args.out)
+        except (TrackerExited, RecordingError) as exc:
+            print(f"what-if replay FAILED: {exc}", file=sys.stderr)
+            return 1
         except Divergence as exc:
             print(f"what-if replay FAILED: {exc}; the learner could have answered otherwise "
                   f"from there, so these flags need a live run", file=sys.stderr)
-            return 1
-        except RecordingError as exc:
-            print(f"what-if replay FAILED: {exc}", file=sys.stderr)
             return 1
         return 0
     note = None

@@ -189,6 +189,12 @@ def test_what_if_replay_gives_a_live_runs_results_with_other_tracker_flags(seq_d
                           env=env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1
     assert "first divergence at record" in proc.stderr and "labels" in proc.stderr
+    # A flag the tracker refuses ends the replay at once, not after --timeout.
+    proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(rec / "run.rec"),
+                           "--what-if=--hybrid-no-such-rule 1", "--out", str(tmp_path / "no"),
+                           "--timeout", "500"], env=env(), capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 1 and "exited with status 2 before record 0" in proc.stderr
 
 
 def summaries(rec: Path) -> tuple[dict, dict]:
