@@ -304,33 +304,29 @@ def main(argv: list[str] | None = None) -> int:
                         "stay byte-identical (module doc); needs --out")
     p.add_argument("--out", metavar="DIR", help="where the --what-if run's results go")
     args = p.parse_args(argv)
-    if args.what_if is not None:
-        if not args.out:
-            p.error("--what-if needs --out DIR")
-        try:
-            if note := platform_note(read_header(args.recording)):
-                print(f"replay: note: {note}", file=sys.stderr)
-            replay_tracker(args.recording, args.seq, args.timeout,
-                           flags=shlex.split(args.what_if), out=args.out)
-        except (TrackerExited, RecordingError) as exc:
-            print(f"what-if replay FAILED: {exc}", file=sys.stderr)
-            return 1
-        except Divergence as exc:
-            print(f"what-if replay FAILED: {exc}; the learner could have answered otherwise "
-                  f"from there, so these flags need a live run", file=sys.stderr)
-            return 1
-        return 0
+    what_if = args.what_if is not None
+    if what_if and not args.out:
+        p.error("--what-if needs --out DIR")
     note = None
     try:
         note = platform_note(read_header(args.recording))
         if note:
             print(f"replay: note: {note}", file=sys.stderr)
+        if what_if:
+            replay_tracker(args.recording, args.seq, args.timeout,
+                           flags=shlex.split(args.what_if), out=args.out)
+            return 0
         if args.side in ("learner", "both"):
             replay_learner(args.recording, args.timeout)
         if args.side in ("tracker", "both"):
             replay_tracker(args.recording, args.seq, args.timeout)
     except (Divergence, RecordingError) as exc:
-        print(f"replay FAILED: {exc}" + (f" ({note})" if note else ""), file=sys.stderr)
+        # A what-if's divergence is no error of the recording: those flags need a live run.
+        hint = ("; the learner could have answered otherwise from there, so these flags need a "
+                "live run" if what_if and isinstance(exc, Divergence)
+                and not isinstance(exc, TrackerExited) else "")
+        print(f"{'what-if ' if what_if else ''}replay FAILED: {exc}{hint}"
+              + (f" ({note})" if note else ""), file=sys.stderr)
         return 1
     print("replay OK: exact match")
     return 0
