@@ -105,7 +105,9 @@ class HybridConfig:
                 "instead of describing every frame again"})
     label_tracks: bool = field(default=False, metadata={
         "help": "tell the learner which confirmed track each patch belongs to, so that it "
-                "self-labels triplets across the gaps that break its own buffers"})
+                "self-labels triplets across the gaps that break its own buffers; a track's "
+                "label lasts while its matches overlap the motion model's prediction by "
+                "--hybrid-vouch-iou, and a re-identification starts a new one"})
 
     def __post_init__(self) -> None:
         """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""

@@ -242,6 +242,24 @@ def test_labels_name_confirmed_tracks_only_and_not_weak_detections():
     assert _update(HybridTracker(HybridConfig()), 1, [(0, 100, 50)]).labels is None
 
 
+def test_a_label_spans_what_motion_vouched_for_and_a_reidentification_starts_another():
+    tr = HybridTracker(HybridConfig(min_hits=3, label_tracks=True, max_lost_s=1.0),
+                       frame_rate=10)
+    out = [_update(tr, f, [(0, 100, 50), (1, 300, 50)]) for f in range(1, 6)]
+    assert out[-1].labels == [1, 2] and out[-1].ids.tolist() == [1, 2]
+    for f in range(6, 9):  # object 0 missed for three frames
+        assert _update(tr, f, [(1, 300, 50)]).labels == [2]
+    # Back where its motion model expects it: the same label, across the missed frames.
+    assert _update(tr, 9, [(0, 100, 50), (1, 300, 50)]).labels == [1, 2]
+    for f in range(10, 13):
+        _update(tr, f, [(1, 300, 50)])
+    # Back 15 px off (IoU 0.14 with its prediction): re-identified by appearance, the same
+    # track, but the learner is not told that the two stretches are one object.
+    out = [_update(tr, f, [(0, 115, 50), (1, 300, 50)]) for f in (13, 14)]
+    assert [o.ids.tolist() for o in out] == [[1, 2], [1, 2]]
+    assert [o.labels for o in out] == [[3, 2], [3, 2]]
+
+
 def test_the_overlap_only_stage_gates_before_solving():
     """Weak detections X, Y (stage 2 only) against tracks A, B: IoU A-X 0.38, B-X 0.74, B-Y 0.36,
     A-Y 0. Solved with A-Y still feasible, B takes X and A-Y is discarded afterwards, so A and Y

@@ -89,6 +89,9 @@ class HybridTrack:
     unlabelled : list
         Raw scores of its detections not labelled yet: objects once it has enough matches,
         not if it ends first (raw scores only; :mod:`~tracker_proc.trackers.scores`).
+    learner_label : int
+        The identity its patches are labelled with for the learner (``label_tracks``): one
+        per stretch of matches that motion vouched for (0: none yet).
     """
 
     mean: np.ndarray
@@ -102,6 +105,7 @@ class HybridTrack:
     frames: list[int] = field(default_factory=list)
     boxes: list[np.ndarray] = field(default_factory=list)
     unlabelled: list[float] = field(default_factory=list)
+    learner_label: int = 0
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -163,6 +167,7 @@ class HybridTracker:
         self.report_motion: ConstantVelocity | None = None
         self._next_id = 1
         self._keys = itertools.count(1)  # of remembered patches (kept)
+        self._learner_labels = itertools.count(1)
         self._done = 0  # the last frame update() finished: an interrupted one is not reported
         self.raw_scores = raw_scores
         self.calibration = ScoreCalibration()
@@ -177,8 +182,9 @@ class HybridTracker:
 
         ``descriptors`` are unit rows, as :mod:`shared.models` returns them. Frames are numbered
         one after the other: :meth:`results` runs the motion model one step per number. The
-        labels (``label_tracks``) are the ids of the confirmed tracks a detection entered the
-        memory of (not a weak one), else 0."""
+        labels (``label_tracks``) name the confirmed track a detection entered the memory of
+        (not a weak one), else 0: one label per stretch of the track that motion vouched for
+        (:meth:`_learner_label`)."""
         c = self.config
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         n = len(boxes)
@@ -215,6 +221,7 @@ class HybridTracker:
                                and pairs.iou[t, d] >= c.vouch_iou])
         self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
         joined = [(self.live[t], d) for t, d in matches]
+        vouched = {id(self.live[t]) for t, d in matches if pairs.iou[t, d] >= c.vouch_iou}
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
@@ -240,12 +247,26 @@ class HybridTracker:
             if track.state != CONFIRMED:
                 continue
             ids[d] = track.track_id
-            labels[d] = 0 if d in weak_set else track.track_id
+            if d not in weak_set:
+                labels[d] = self._learner_label(track, id(track) in vouched)
             online.append((cxcywh_to_xywh(track.mean[:4])[0] if c.filtered_boxes
                            else boxes[d], track.track_id, d))
         self.live = survivors
         self._done = frame
         return frame_tracks(n, online, ids, costs, labels if c.label_tracks else None)
+
+    def _learner_label(self, track: HybridTrack, vouched: bool) -> int:
+        """The learner's identity for a confirmed track's patch matched this frame.
+
+        Patches of one label become the learner's positives, so a label claims only what two
+        cues agree on: a match whose box overlaps the motion model's prediction by
+        ``vouch_iou`` (the evidence the adaptive gate also trusts) continues the track's label,
+        across missed frames too; any other (a re-identification after coasting, a jump) may be
+        the tracker's own mistake and starts a new label, so that no triplet spans it.
+        """
+        if not vouched or track.learner_label == 0:
+            track.learner_label = next(self._learner_labels)
+        return track.learner_label
 
     def _label(self, track: HybridTrack, raw: float) -> None:
         """Self-label a raw score (:mod:`~tracker_proc.trackers.scores`): an object once its
