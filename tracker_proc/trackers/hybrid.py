@@ -213,15 +213,16 @@ class HybridTracker:
         matches = m1 + m2 + m3
         costs = [pairs.app[t, d] for t, d in matches]
 
+        # Matches that motion vouches for are true pairs whatever their appearance: they
+        # calibrate the gate, and they carry a track's label for the learner on.
+        vouched = [(t, d) for t, d in matches if pairs.iou[t, d] >= c.vouch_iou]
         if c.adaptive_gate:
-            # Matches that motion vouches for are true pairs whatever their appearance: their
-            # costs say what a true match costs under the current weights.
-            self.gate.observe([pairs.app[t, d] for t, d in matches
-                               if self.live[t].hits >= c.min_hits
-                               and pairs.iou[t, d] >= c.vouch_iou])
+            # Their costs say what a true match costs under the current weights.
+            self.gate.observe([pairs.app[t, d] for t, d in vouched
+                               if self.live[t].hits >= c.min_hits])
         self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
         joined = [(self.live[t], d) for t, d in matches]
-        vouched = {id(self.live[t]) for t, d in matches if pairs.iou[t, d] >= c.vouch_iou}
+        vouched_tracks = {id(self.live[t]) for t, _ in vouched}
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
@@ -248,7 +249,7 @@ class HybridTracker:
                 continue
             ids[d] = track.track_id
             if d not in weak_set:
-                labels[d] = self._learner_label(track, id(track) in vouched)
+                labels[d] = self._learner_label(track, id(track) in vouched_tracks)
             online.append((cxcywh_to_xywh(track.mean[:4])[0] if c.filtered_boxes
                            else boxes[d], track.track_id, d))
         self.live = survivors
