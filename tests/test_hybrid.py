@@ -260,6 +260,19 @@ def test_a_label_spans_what_motion_vouched_for_and_a_reidentification_starts_ano
     assert [o.labels for o in out] == [[3, 2], [3, 2]]
 
 
+@pytest.mark.parametrize(("vouch_iou", "label"), [(0.4, 1), (0.5, 2)])
+def test_a_label_goes_on_only_as_far_as_motion_vouches(vouch_iou, label):
+    """Back 8 px off after two missed frames, IoU 0.43 with its prediction: the same label
+    where that overlap vouches for the match, a new one where it does not."""
+    tr = HybridTracker(HybridConfig(label_tracks=True, vouch_iou=vouch_iou), frame_rate=10)
+    for f in range(1, 6):
+        _update(tr, f, [(0, 100, 50)])
+    for f in (6, 7):
+        _update(tr, f, [])
+    out = _update(tr, 8, [(0, 108, 50)])
+    assert out.ids.tolist() == [1] and out.labels == [label]
+
+
 def test_the_overlap_only_stage_gates_before_solving():
     """Weak detections X, Y (stage 2 only) against tracks A, B: IoU A-X 0.38, B-X 0.74, B-Y 0.36,
     A-Y 0. Solved with A-Y still feasible, B takes X and A-Y is discarded afterwards, so A and Y
