@@ -14,9 +14,10 @@ rule, say), its results kept in ``--out``. The learner's answers depend only on 
 receives, so while every message the changed tracker sends is still byte-identical to the
 recorded one, the recorded answers are exactly what the learner would have sent, and the
 results are exactly those of a live run with these flags, at the speed of a run without
-learning. That holds for rules that decide association only (the learner is told nothing of
-it unless ``--hybrid-label-tracks`` or ``--hybrid-share-descriptors``); at the first message
-that differs the replay stops, as a live run is then needed.
+learning. That holds for rules that decide association only, in a recording without the track
+labels (``--no-hybrid-label-tracks``; the labels are the tracks, so almost any such rule changes
+them) and without ``--hybrid-share-descriptors``; at the first message that differs the replay
+stops, as a live run is then needed.
 
 Exit status 0 only on an exact match; otherwise a report of the first divergence::
 
@@ -325,6 +326,10 @@ def main(argv: list[str] | None = None) -> int:
         hint = ("; the learner could have answered otherwise from there, so these flags need a "
                 "live run" if what_if and isinstance(exc, Divergence)
                 and not isinstance(exc, TrackerExited) else "")
+        if hint and "labels" in str(exc):
+            hint += ("; the learner is told the tracks (labels), so rules of association "
+                     "are screened on a run recorded with --no-hybrid-label-tracks, replayed "
+                     "without them")
         print(f"{'what-if ' if what_if else ''}replay FAILED: {exc}{hint}"
               + (f" ({note})" if note else ""), file=sys.stderr)
         return 1

@@ -103,11 +103,12 @@ class HybridConfig:
         "help": "send the learner the descriptors the tracker computed with each frame, so "
                 "that it builds its selective buffers from them (weights --lag frames older) "
                 "instead of describing every frame again"})
-    label_tracks: bool = field(default=False, metadata={
+    label_tracks: bool = field(default=True, metadata={
         "help": "tell the learner which confirmed track each patch belongs to, so that it "
                 "self-labels triplets across the gaps that break its own buffers; a track's "
                 "label lasts while its matches overlap the motion model's prediction by "
-                "--hybrid-vouch-iou, and a re-identification starts a new one"})
+                "--hybrid-vouch-iou, and a re-identification starts a new one (off: the "
+                "learner's own selective buffers only, as the paper's learner)"})
 
     def __post_init__(self) -> None:
         """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""

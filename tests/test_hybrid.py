@@ -239,7 +239,8 @@ def test_labels_name_confirmed_tracks_only_and_not_weak_detections():
     assert out.labels == [0, 0] and out.ids.tolist() == [1, 0]  # weak; a new tentative track
     assert _update(tr, 5, [(0, 110, 50)]).labels == [1]
     # Without label_tracks the learner is told nothing.
-    assert _update(HybridTracker(HybridConfig()), 1, [(0, 100, 50)]).labels is None
+    assert _update(HybridTracker(HybridConfig(label_tracks=False)), 1,
+                   [(0, 100, 50)]).labels is None
 
 
 def test_a_label_spans_what_motion_vouched_for_and_a_reidentification_starts_another():

@@ -114,15 +114,18 @@ def test_hybrid_learns_swaps_and_is_deterministic(occluded, tmp_path):
 
 
 def test_the_learner_self_labels_from_confirmed_tracks(occluded, tmp_path):
-    """--hybrid-label-tracks: the tracker sends its identities with the next frame, and the
-    learner makes triplets of them where its own buffers broke (the occlusion), deterministic
-    as any run."""
+    """Track labels (the default, --hybrid-label-tracks): the tracker sends its identities
+    with the next frame, and the learner makes triplets of them where its own buffers broke
+    (the occlusion), deterministic as any run; --no-hybrid-label-tracks sends none."""
     seq, _ = occluded
     outs = [tmp_path / "a", tmp_path / "b"]
     logs = [_run("--seq", str(seq), "--out", str(out), "--tracker", "hybrid",
-                 "--hybrid-label-tracks", launcher="launch").stderr for out in outs]
+                 launcher="launch").stderr for out in outs]
     labelled = re.search(r"(\d+) triplets \((\d+) of the tracker's identities\)", logs[0])
     assert labelled and int(labelled[2]) > 0, logs[0][-2000:]
     assert ((outs[0] / f"{NAME}.txt").read_bytes() == (outs[1] / f"{NAME}.txt").read_bytes())
     plain = json.loads((tmp_path / "a" / f"{NAME}.run.json").read_text())
     assert plain["learner"]["triplets"] == int(labelled[1])
+    off = _run("--seq", str(seq), "--out", str(tmp_path / "off"), "--tracker", "hybrid",
+               "--no-hybrid-label-tracks", launcher="launch").stderr
+    assert "triplets" in off and "of the tracker's identities" not in off, off[-2000:]

@@ -171,9 +171,10 @@ def test_what_if_replay_gives_a_live_runs_results_with_other_tracker_flags(seq_d
     """The learner's answers depend only on what it receives, so a tracker whose messages stay
     byte-identical under changed flags gets exactly the answers a live learner would give."""
     rec, live, what_if = tmp_path / "rec", tmp_path / "live", tmp_path / "what_if"
-    launch("--seq", str(seq_dir), "--out", str(rec), "--record", str(rec / "run.rec"),
-           "--precision", "fp32")
-    launch("--seq", str(seq_dir), "--out", str(live), "--precision", "fp32", *WHAT_IF.split())
+    # Without the track labels: a rule that changes association changes them too (below).
+    plain = ("--precision", "fp32", "--no-hybrid-label-tracks")
+    launch("--seq", str(seq_dir), "--out", str(rec), "--record", str(rec / "run.rec"), *plain)
+    launch("--seq", str(seq_dir), "--out", str(live), *plain, *WHAT_IF.split())
     name = f"{SEQ_ARGS['name']}.txt"
     assert (live / name).read_bytes() != (rec / name).read_bytes()  # the flags change rows
     proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(rec / "run.rec"),
@@ -189,6 +190,7 @@ def test_what_if_replay_gives_a_live_runs_results_with_other_tracker_flags(seq_d
                           env=env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1
     assert "first divergence at record" in proc.stderr and "labels" in proc.stderr
+    assert "recorded with --no-hybrid-label-tracks" in proc.stderr  # the hint
     # A flag the tracker refuses ends the replay at once, not after --timeout.
     proc = subprocess.run([sys.executable, "-m", "delta_tracking.replay", str(rec / "run.rec"),
                            "--what-if=--hybrid-no-such-rule 1", "--out", str(tmp_path / "no"),
