@@ -58,7 +58,12 @@ _CLOSES = {"hello": {"welcome"}, "seq_start": {"ack"}, "frame": {"ack"}, "seq_en
 
 
 class Divergence(Exception):
-    """The replay did not reproduce the recording; the message says where."""
+    """The replay did not reproduce the recording; the message says where, ``fields`` which
+    header fields of the first differing message differ (empty: not known)."""
+
+    def __init__(self, message: str, fields: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.fields = fields
 
 
 class TrackerExited(Divergence):
@@ -122,7 +127,7 @@ def _differs(what: str, rec: Record, got: list | None) -> Divergence:
             if want.get(k) != have.get(k)}
     detail = (", ".join(f"{k}: recorded {a!r}, replayed {b!r}" for k, (a, b) in diff.items())
               or "headers equal, buffers differ")
-    return Divergence(f"first divergence at {_where(rec)}: {detail}")
+    return Divergence(f"first divergence at {_where(rec)}: {detail}", tuple(diff))
 
 
 def _replace(argv: list[str], flag: str, values: list[str] | None) -> list[str]:
@@ -326,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         hint = ("; the learner could have answered otherwise from there, so these flags need a "
                 "live run" if what_if and isinstance(exc, Divergence)
                 and not isinstance(exc, TrackerExited) else "")
-        if hint and "labels" in str(exc):
+        if hint and "labels" in exc.fields:
             hint += ("; the learner is told the tracks (labels), so rules of association "
                      "are screened on a run recorded with --no-hybrid-label-tracks, replayed "
                      "without them")
