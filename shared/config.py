@@ -61,6 +61,11 @@ class HybridConfig:
                 "the previous frame, with the detections left, weak ones included)"})
     vouch_iou: float = field(default=0.5, metadata={
         "help": "matches overlapping their prediction this much calibrate the appearance gate"})
+    vouch_unambiguous: bool = field(default=False, metadata={
+        "help": "a learner's label goes on across a match that overlaps its prediction by "
+                "--hybrid-min-iou with no rival track or detection at that overlap, instead "
+                "of one overlapping by --hybrid-vouch-iou (the gate keeps that rule; "
+                "experimental: measured on part of the suite, README)"})
     adaptive_gate: bool = field(default=True, metadata={
         "help": "gate appearance relative to recent true-match costs; off: the constant "
                 "--hybrid-gate-prior"})

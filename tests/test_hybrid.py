@@ -16,6 +16,7 @@ from tracker_proc.trackers.hybrid import (
     combined_cost,
     interpolate_gaps,
     split_by_score,
+    vouched_matches,
 )
 
 DIM = 16
@@ -272,6 +273,39 @@ def test_a_label_goes_on_only_as_far_as_motion_vouches(vouch_iou, label):
         _update(tr, f, [])
     out = _update(tr, 8, [(0, 108, 50)])
     assert out.ids.tolist() == [1] and out.labels == [label]
+
+
+def test_vouched_matches_by_overlap_or_by_overlap_without_a_rival():
+    # Tracks 0, 1 against detections 0, 1: track 1's prediction overlaps both detections.
+    iou = np.array([[0.45, 0.0], [0.35, 0.8]])
+    matches = [(0, 0), (1, 1)]
+    assert vouched_matches(matches, iou, 0.5) == [(1, 1)]
+    assert vouched_matches(matches, iou, 0.3, unambiguous=True) == []
+    assert vouched_matches(matches, iou, 0.4, unambiguous=True) == [(0, 0), (1, 1)]
+    # A rival detection for the track's prediction breaks it too.
+    iou = np.array([[0.45, 0.31]])
+    assert vouched_matches([(0, 0)], iou, 0.3, unambiguous=True) == []
+    assert vouched_matches([(0, 0)], iou, 0.3) == [(0, 0)]
+
+
+def test_an_unambiguous_match_carries_a_label_a_fixed_overlap_would_break():
+    """Back 8 px off after two missed frames (IoU 0.43, as above): an isolated object keeps
+    its label; with a second object's track close enough to overlap it, the label breaks."""
+    def run(others: list[tuple[int, float, float]], unambiguous: bool = True,
+            ) -> tuple[list[int], list[float]]:
+        tr = HybridTracker(HybridConfig(label_tracks=True, vouch_unambiguous=unambiguous),
+                           frame_rate=10)
+        for f in range(1, 6):
+            _update(tr, f, [(0, 100, 50), *others])
+        for f in (6, 7):
+            _update(tr, f, others)
+        return _update(tr, 8, [(0, 108, 50), *others]).labels, list(tr.gate.costs)
+
+    assert run([])[0] == [1]
+    assert run([(1, 116, 50)])[0][0] not in (0, 1)
+    # The gate is calibrated as without the flag: only the labels change.
+    assert run([], unambiguous=False)[0] == [2]
+    assert run([])[1] == run([], unambiguous=False)[1]
 
 
 def test_the_overlap_only_stage_gates_before_solving():

@@ -127,6 +127,24 @@ def split_by_score(scores: np.ndarray, high: float, low: float,
     return np.flatnonzero(confident), np.flatnonzero(weak)
 
 
+def vouched_matches(matches: list[tuple[int, int]], iou: np.ndarray, threshold: float, *,
+                    unambiguous: bool = False) -> list[tuple[int, int]]:
+    """The ``(track, detection)`` matches that motion vouches for.
+
+    ``iou`` is every live track's predicted box against every detection. A match is vouched
+    for when its overlap is ``threshold`` or more; with ``unambiguous`` also only when no other
+    track's prediction overlaps its detection, and no other detection its track's prediction,
+    by ``threshold``: overlap alone would have made the pair, with no rival either way. That
+    asks for no overlap a slow camera or a wobbling detector may not reach (at a quarter of
+    PETS09's frame rate 46% of the true matches in consecutive frames overlap their prediction
+    by less than 0.5), and it leaves out the pairs of a crowd, where the tracker's own mistakes
+    are.
+    """
+    over = iou >= threshold
+    return [(t, d) for t, d in matches if over[t, d] and not (
+        unambiguous and (over[t].sum() > 1 or over[:, d].sum() > 1))]
+
+
 def combined_cost(appearance: np.ndarray, iou: np.ndarray, gate: float, weight: float,
                   ) -> np.ndarray:
     """Appearance and overlap in one cost, each scaled to ``[0, 1]`` at its gate.
@@ -214,15 +232,18 @@ class HybridTracker:
         costs = [pairs.app[t, d] for t, d in matches]
 
         # Matches that motion vouches for are true pairs whatever their appearance: they
-        # calibrate the gate, and they carry a track's label for the learner on.
-        vouched = [(t, d) for t, d in matches if pairs.iou[t, d] >= c.vouch_iou]
+        # calibrate the gate, and they carry a track's label for the learner on (with
+        # vouch_unambiguous by a rule of their own, so that no-learning runs do not change).
+        vouched = vouched_matches(matches, pairs.iou, c.vouch_iou)
+        labelled = (vouched_matches(matches, pairs.iou, c.min_iou, unambiguous=True)
+                    if c.vouch_unambiguous else vouched)
         if c.adaptive_gate:
             # Their costs say what a true match costs under the current weights.
             self.gate.observe([pairs.app[t, d] for t, d in vouched
                                if self.live[t].hits >= c.min_hits])
         self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
         joined = [(self.live[t], d) for t, d in matches]
-        vouched_tracks = {id(self.live[t]) for t, _ in vouched}
+        vouched_tracks = {id(self.live[t]) for t, _ in labelled}
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
@@ -261,7 +282,8 @@ class HybridTracker:
 
         Patches of one label become the learner's positives, so a label claims only what two
         cues agree on: a match whose box overlaps the motion model's prediction by
-        ``vouch_iou`` (the evidence the adaptive gate also trusts) continues the track's label,
+        ``vouch_iou`` (the evidence the adaptive gate also trusts; with ``vouch_unambiguous``,
+        by ``min_iou`` with no rival: :func:`vouched_matches`) continues the track's label,
         across missed frames too; any other (a re-identification after coasting, a jump) may be
         the tracker's own mistake and starts a new label, so that no triplet spans it.
         """
