@@ -137,8 +137,8 @@ def vouched_matches(matches: list[tuple[int, int]], iou: np.ndarray, threshold: 
     by ``threshold``: overlap alone would have made the pair, with no rival either way. That
     asks for no overlap a slow camera or a wobbling detector may not reach (at a quarter of
     PETS09's frame rate 46% of the true matches in consecutive frames overlap their prediction
-    by less than 0.5), and it leaves out the pairs of a crowd, where the tracker's own mistakes
-    are.
+    by less than 0.5), and it leaves out the pairs of a crowd, which overlap alone does not tell
+    apart.
     """
     over = iou >= threshold
     return [(t, d) for t, d in matches if over[t, d] and not (
@@ -232,8 +232,8 @@ class HybridTracker:
         costs = [pairs.app[t, d] for t, d in matches]
 
         # Matches that motion vouches for are true pairs whatever their appearance: they
-        # calibrate the gate, and they carry a track's label for the learner on (with
-        # vouch_unambiguous by a rule of their own, so that no-learning runs do not change).
+        # calibrate the gate, and they carry a track's label for the learner on (the labels
+        # by a rule of their own with vouch_unambiguous, which leaves no-learning runs alone).
         vouched = vouched_matches(matches, pairs.iou, c.vouch_iou)
         labelled = (vouched_matches(matches, pairs.iou, c.min_iou, unambiguous=True)
                     if c.vouch_unambiguous else vouched)
