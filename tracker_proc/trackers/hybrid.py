@@ -243,7 +243,7 @@ class HybridTracker:
                                if self.live[t].hits >= c.min_hits])
         self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
         joined = [(self.live[t], d) for t, d in matches]
-        vouched_tracks = {id(self.live[t]) for t, _ in labelled}
+        labelled_tracks = {id(self.live[t]) for t, _ in labelled}
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
@@ -270,7 +270,7 @@ class HybridTracker:
                 continue
             ids[d] = track.track_id
             if d not in weak_set:
-                labels[d] = self._learner_label(track, id(track) in vouched_tracks)
+                labels[d] = self._learner_label(track, id(track) in labelled_tracks)
             online.append((cxcywh_to_xywh(track.mean[:4])[0] if c.filtered_boxes
                            else boxes[d], track.track_id, d))
         self.live = survivors
