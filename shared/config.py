@@ -60,12 +60,13 @@ class HybridConfig:
         "help": "IoU an overlap-only match needs (the second stage: tracks followed until "
                 "the previous frame, with the detections left, weak ones included)"})
     vouch_iou: float = field(default=0.5, metadata={
-        "help": "matches overlapping their prediction this much calibrate the appearance gate"})
-    vouch_unambiguous: bool = field(default=False, metadata={
-        "help": "a learner's label goes on across a match that overlaps its prediction by "
-                "--hybrid-min-iou with no rival track or detection at that overlap, instead "
-                "of one overlapping by --hybrid-vouch-iou (the gate keeps that rule; "
-                "experimental: measured on part of the suite, README)"})
+        "help": "with --no-hybrid-vouch-unambiguous: matches overlapping their prediction "
+                "this much calibrate the appearance gate and carry a learner's label on"})
+    vouch_unambiguous: bool = field(default=True, metadata={
+        "help": "motion vouches for a match that overlaps its prediction by --hybrid-min-iou "
+                "with no rival track or detection at that overlap: such matches calibrate "
+                "the appearance gate and carry a learner's label on; off: a fixed overlap, "
+                "--hybrid-vouch-iou, which a slow camera or a wobbling detector may not reach"})
     adaptive_gate: bool = field(default=True, metadata={
         "help": "gate appearance relative to recent true-match costs; off: the constant "
                 "--hybrid-gate-prior"})
@@ -111,8 +112,8 @@ class HybridConfig:
     label_tracks: bool = field(default=True, metadata={
         "help": "tell the learner which confirmed track each patch belongs to, so that it "
                 "self-labels triplets across the gaps that break its own buffers; a track's "
-                "label lasts while its matches overlap the motion model's prediction by "
-                "--hybrid-vouch-iou, and a re-identification starts a new one (off: the "
+                "label lasts while motion vouches for its matches (--hybrid-vouch-unambiguous), "
+                "and a re-identification starts a new one (off: the "
                 "learner's own selective buffers only, as the paper's learner)"})
 
     def __post_init__(self) -> None:

@@ -266,7 +266,8 @@ def test_a_label_spans_what_motion_vouched_for_and_a_reidentification_starts_ano
 def test_a_label_goes_on_only_as_far_as_motion_vouches(vouch_iou, label):
     """Back 8 px off after two missed frames, IoU 0.43 with its prediction: the same label
     where that overlap vouches for the match, a new one where it does not."""
-    tr = HybridTracker(HybridConfig(label_tracks=True, vouch_iou=vouch_iou), frame_rate=10)
+    tr = HybridTracker(HybridConfig(label_tracks=True, vouch_unambiguous=False,
+                                    vouch_iou=vouch_iou), frame_rate=10)
     for f in range(1, 6):
         _update(tr, f, [(0, 100, 50)])
     for f in (6, 7):
@@ -303,9 +304,10 @@ def test_an_unambiguous_match_carries_a_label_a_fixed_overlap_would_break():
 
     assert run([])[0] == [1]
     assert run([(1, 116, 50)])[0][0] not in (0, 1)
-    # The gate is calibrated as without the flag: only the labels change.
     assert run([], unambiguous=False)[0] == [2]
-    assert run([])[1] == run([], unambiguous=False)[1]
+    # The gate trusts the same matches as the labels: the flag's gate also saw frame 8's cost.
+    with_flag, without = run([])[1], run([], unambiguous=False)[1]
+    assert len(with_flag) == len(without) + 1 and with_flag[:-1] == without
 
 
 def test_the_overlap_only_stage_gates_before_solving():

@@ -232,18 +232,16 @@ class HybridTracker:
         costs = [pairs.app[t, d] for t, d in matches]
 
         # Matches that motion vouches for are true pairs whatever their appearance: they
-        # calibrate the gate, and they carry a track's label for the learner on (the labels
-        # by a rule of their own with vouch_unambiguous, which leaves no-learning runs alone).
-        vouched = vouched_matches(matches, pairs.iou, c.vouch_iou)
-        labelled = (vouched_matches(matches, pairs.iou, c.min_iou, unambiguous=True)
-                    if c.vouch_unambiguous else vouched)
+        # calibrate the gate, and they carry a track's label for the learner on.
+        vouched = (vouched_matches(matches, pairs.iou, c.min_iou, unambiguous=True)
+                   if c.vouch_unambiguous else vouched_matches(matches, pairs.iou, c.vouch_iou))
         if c.adaptive_gate:
             # Their costs say what a true match costs under the current weights.
             self.gate.observe([pairs.app[t, d] for t, d in vouched
                                if self.live[t].hits >= c.min_hits])
         self._correct([self.live[t] for t, _ in matches], boxes[[d for _, d in matches]])
         joined = [(self.live[t], d) for t, d in matches]
-        labelled_tracks = {id(self.live[t]) for t, _ in labelled}
+        vouched_tracks = {id(self.live[t]) for t, _ in vouched}
         matched = {t for t, _ in matches}
         survivors: list[HybridTrack] = []
         for i, track in enumerate(self.live):
@@ -270,7 +268,7 @@ class HybridTracker:
                 continue
             ids[d] = track.track_id
             if d not in weak_set:
-                labels[d] = self._learner_label(track, id(track) in labelled_tracks)
+                labels[d] = self._learner_label(track, id(track) in vouched_tracks)
             online.append((cxcywh_to_xywh(track.mean[:4])[0] if c.filtered_boxes
                            else boxes[d], track.track_id, d))
         self.live = survivors
@@ -281,11 +279,12 @@ class HybridTracker:
         """The learner's identity for a confirmed track's patch matched this frame.
 
         Patches of one label become the learner's positives, so a label claims only what two
-        cues agree on: a match whose box overlaps the motion model's prediction by
-        ``vouch_iou`` (the evidence the adaptive gate also trusts; with ``vouch_unambiguous``,
-        by ``min_iou`` with no rival: :func:`vouched_matches`) continues the track's label,
-        across missed frames too; any other (a re-identification after coasting, a jump) may be
-        the tracker's own mistake and starts a new label, so that no triplet spans it.
+        cues agree on: a match that motion vouches for (the evidence the adaptive gate also
+        trusts: an overlap of ``min_iou`` with its prediction and no rival, or with
+        ``vouch_unambiguous`` off one of ``vouch_iou``; :func:`vouched_matches`) continues the
+        track's label, across missed frames too; any other (a re-identification after coasting,
+        a jump) may be the tracker's own mistake and starts a new label, so that no triplet
+        spans it.
         """
         if not vouched or track.learner_label == 0:
             track.learner_label = next(self._learner_labels)
