@@ -265,8 +265,9 @@ class Tracker:
         Returns
         -------
         ``(M, 8)`` float64 ``x1, y1, x2, y2, id, score, class, det_index``: the confirmed
-        tracks matched in this frame, their boxes as known now (the hybrid tracker's motion
-        model, after the match); ``score`` and ``class`` are their detection's (1 and 0 when
+        tracks matched in this frame (the hybrid tracker's: matched about as often as the
+        others so far, ``report_match_share``), their boxes as known now (the hybrid tracker's
+        motion model, after the match); ``score`` and ``class`` are their detection's (1 and 0 when
         ``dets`` had none), ``det_index`` its row in ``dets``.
         """
         if self._closed:

@@ -98,8 +98,15 @@ class HybridConfig:
                 "linear), in the results file only: never used to associate"})
     report_min_s: float = field(default=1.0, metadata={
         "help": "seconds of matches a track needs to be in the end-of-sequence results (the "
-                "paper erases tracks of under 12 patches); the online rows report every "
-                "confirmed track as it goes; 0: every confirmed track"})
+                "paper erases tracks of under 12 patches); the online rows report a confirmed "
+                "track as it goes (--hybrid-report-match-share applies); 0: every confirmed "
+                "track"})
+    report_match_share: float = field(default=0.5, metadata={
+        "help": "a track is reported (online rows and results) only when matched in at least "
+                "this share of the frames from its first match to its last, against the "
+                "sequence's median track of --hybrid-report-min-s matches: an object is "
+                "detected about as often as the others, a background box that fires now and "
+                "then is not; 0: off"})
     swap_spread: int = field(default=8, metadata={
         "help": "frames a weight swap is spread over: the tracker's memory is re-described "
                 "under the new weights in the background and they are put in use this many "
@@ -121,7 +128,7 @@ class HybridConfig:
         at_least = {"min_hits": 1, "memory": 1, "gate_window": 1, "max_lost_s": 0, "gate_k": 0,
                     "swap_spread": 0, "report_min_s": 0}
         above_zero = ("gate_prior", "std_position", "std_velocity", "reference_fps")
-        fractions = ("appearance_weight", "min_iou", "vouch_iou")
+        fractions = ("appearance_weight", "min_iou", "vouch_iou", "report_match_share")
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool):

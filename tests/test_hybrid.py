@@ -14,7 +14,9 @@ from tracker_proc.trackers.hybrid import (
     TENTATIVE,
     HybridTracker,
     combined_cost,
+    frequent_enough,
     interpolate_gaps,
+    match_rate,
     split_by_score,
     vouched_matches,
 )
@@ -82,6 +84,49 @@ def test_the_results_keep_the_tracks_matched_for_report_min_s():
             online += [i for i in _frame(tr, f, objects) if i]
         assert set(online) == {1, 2}
         assert sorted({r[1] for r in tr.results()}) == reported
+
+
+def test_match_rates_are_compared_with_the_sequences_median_track():
+    assert match_rate([3, 4, 5, 6]) == 1.0
+    assert match_rate([1, 2, 3, 8, 13]) == pytest.approx(5 / 13)
+    typical = np.array([1.0, 0.9, 0.2])  # median 0.9: half of it is 0.45
+    assert frequent_enough(np.array([0.9, 0.45, 0.44, 0.2]), typical, 0.5).tolist() == [
+        True, True, False, False]
+    # A detector that misses 60% of its boxes lowers every rate alike: all are kept.
+    assert frequent_enough(np.array([0.4, 0.35, 0.3]), np.array([0.4, 0.35, 0.3]), 0.5).all()
+    assert frequent_enough(np.array([0.1]), np.array([]), 0.5).all()  # nothing to compare with
+    assert frequent_enough(np.array([0.1]), typical, 0.0).all()  # the rule off
+
+
+def _static_box_scene(tr: HybridTracker) -> list[int]:
+    """Two people walking, detected in every frame of 40, and a background box at one place
+    detected in frames 1-3 (confirmed) and then in every fifth frame, coasting in between;
+    returns the ids in the online rows."""
+    online = []
+    for f in range(1, 41):
+        objects = [(0, 100 + 2 * f, 50), (1, 100 + 2 * f, 300)]
+        if f <= 3 or f % 5 == 3:
+            objects.append((2, 500, 150))
+        online += _update(tr, f, objects).online[:, 4].astype(int).tolist()
+    return online
+
+
+def test_a_track_matched_far_less_often_than_the_others_is_not_reported():
+    """The background box's track is matched in 10 of its 38 frames (0.26), the people's in
+    all of theirs: under half the median, so neither its online rows after its rate fell nor
+    its results are reported; with the rule off (0) both are."""
+    config = dict(report_min_s=0.5, max_lost_s=1.0)
+    tr = HybridTracker(HybridConfig(**config), frame_rate=10)
+    online = _static_box_scene(tr)
+    box = next(t.track_id for t in tr.tracks() if t.boxes[0][0] == 500)
+    assert match_rate(next(t for t in tr.tracks() if t.track_id == box).frames) == (
+        pytest.approx(10 / 38))
+    assert online.count(box) == 2  # frames 3 and 8: 3 of 3 frames matched, then 4 of 8
+    assert box not in {r[1] for r in tr.results()}
+    assert len({r[1] for r in tr.results()}) == 2
+    off = HybridTracker(HybridConfig(**config, report_match_share=0), frame_rate=10)
+    assert _static_box_scene(off).count(box) == 8  # every match from the confirming one
+    assert box in {r[1] for r in off.results()}
 
 
 def test_ids_count_confirmed_tracks_and_online_rows_are_the_filtered_boxes():

@@ -3,7 +3,8 @@ frame is decided, so that a consumer can follow a live run (``tail -f``) and a r
 killed keeps every frame it finished.
 
 The rows are what :meth:`delta_tracking.Tracker.update` returns: the confirmed tracks matched in
-the frame, with the box known then (``FrameTracks.online``). The end-of-sequence ``SEQ.txt`` may
+the frame that the tracker reports (the hybrid's: matched often enough so far), with the box
+known then (``FrameTracks.online``). The end-of-sequence ``SEQ.txt`` may
 differ: it can use later frames (the hybrid tracker's smoothing, the frames a re-identified
 track coasted through).
 """

@@ -37,8 +37,10 @@ class FrameTracks(NamedTuple):
         Per detection, the id of the confirmed track it joined; 0 for one that joined a track
         not confirmed yet, or none.
     online : (M, 6) float64
-        The frame's online rows, one per confirmed track matched in it: its box ``x, y, w, h``
-        (1-based, as MOT files give them) as known now, its id and the index of its detection.
+        The frame's online rows, one per confirmed track matched in it that the tracker
+        reports (the hybrid's: matched often enough so far, ``report_match_share``): its box
+        ``x, y, w, h`` (1-based, as MOT files give them) as known now, its id and the index of
+        its detection.
         Causal: later frames never change them (the results may, e.g. by smoothing).
     costs : (K,) float64
         Appearance cost of each match of the frame (for plots; never fed back).

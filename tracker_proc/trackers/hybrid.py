@@ -21,7 +21,9 @@ into probabilities from the tracker's own decisions (:mod:`tracker_proc.trackers
 
 A track takes its id when it is confirmed (:mod:`tracker_proc.trackers`); the online rows are
 the confirmed tracks matched in the frame, with the Kalman filter's box after the match
-(``filtered_boxes``; else the detection's).
+(``filtered_boxes``; else the detection's), that are matched often enough to be objects
+(``report_match_share``, :func:`frequent_enough`); the results keep those tracks that also have
+``report_min_s`` of matches.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from shared.config import HybridConfig
 from shared.distance import cosine_distance_np
@@ -145,6 +148,29 @@ def vouched_matches(matches: list[tuple[int, int]], iou: np.ndarray, threshold: 
         unambiguous and (over[t].sum() > 1 or over[:, d].sum() > 1))]
 
 
+def match_rate(frames: list[int]) -> float:
+    """The share of the frames from a track's first match to its last that it was matched in
+    (``frames``: those of its matches, ascending)."""
+    return len(frames) / (frames[-1] - frames[0] + 1)
+
+
+def frequent_enough(rates: ArrayLike, typical: ArrayLike, share: float) -> np.ndarray:
+    """Which tracks of match rates ``rates`` (:func:`match_rate`) are matched at least
+    ``share`` times as often as the median of ``typical`` (the sequence's tracks with evidence
+    enough to be reported); all of them when ``typical`` is empty or ``share`` is 0.
+
+    An object in view is detected about as often as the others are, whatever the detector's
+    recall (40% of the detections dropped at random lowers every track's rate alike), while a
+    background box that fires now and then in one place keeps a confirmed track alive on a
+    fraction of its frames, coasting in between. Relative to the median, not a fixed rate, so
+    that the rule follows the detector; the median holds while such tracks are the minority.
+    """
+    rates, typical = np.asarray(rates, dtype=np.float64), np.asarray(typical, dtype=np.float64)
+    if not share or not typical.size:
+        return np.ones(len(rates), dtype=bool)
+    return rates >= share * float(np.median(typical))
+
+
 def combined_cost(appearance: np.ndarray, iou: np.ndarray, gate: float, weight: float,
                   ) -> np.ndarray:
     """Appearance and overlap in one cost, each scaled to ``[0, 1]`` at its gate.
@@ -191,6 +217,9 @@ class HybridTracker:
         self.calibration = ScoreCalibration()
         self.evidence_hits = max(c.min_hits, round(EVIDENCE_S * frame_rate))
         self.report_min_hits = max(1, round(c.report_min_s * frame_rate))
+        # Match rates of the ended tracks with report_min_hits matches (final: kept, not
+        # recomputed every frame).
+        self._ended_rates: list[float] = []
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -257,7 +286,7 @@ class HybridTracker:
             track = self._start(boxes[d])
             survivors.append(track)
             joined.append((track, d))
-        ids, labels, online = [0] * n, [0] * n, []
+        ids, labels, shown = [0] * n, [0] * n, []
         for track, d in joined:
             # Weak detections place the box but do not enter the appearance memory.
             self._hit(track, frame, boxes[d], descriptors[d], patches[d],
@@ -269,11 +298,24 @@ class HybridTracker:
             ids[d] = track.track_id
             if d not in weak_set:
                 labels[d] = self._learner_label(track, id(track) in vouched_tracks)
-            online.append((cxcywh_to_xywh(track.mean[:4])[0] if c.filtered_boxes
-                           else boxes[d], track.track_id, d))
+            shown.append((track, d))
         self.live = survivors
         self._done = frame
+        if shown and c.report_match_share:
+            # Every frame, the rule the results follow at the end, on the tracks so far.
+            often = frequent_enough([match_rate(t.frames) for t, _ in shown],
+                                    self._typical_rates(), c.report_match_share)
+            shown = [s for s, keep in zip(shown, often, strict=True) if keep]
+        online = [(cxcywh_to_xywh(t.mean[:4])[0] if c.filtered_boxes else boxes[d],
+                   t.track_id, d) for t, d in shown]
         return frame_tracks(n, online, ids, costs, labels if c.label_tracks else None)
+
+    def _typical_rates(self) -> np.ndarray:
+        """Match rates of the confirmed tracks so far with ``report_min_hits`` matches: what
+        :func:`frequent_enough` compares a track with."""
+        live = [match_rate(t.frames) for t in self.live
+                if t.state == CONFIRMED and t.hits >= self.report_min_hits]
+        return np.asarray(self._ended_rates + live, dtype=np.float64)
 
     def _learner_label(self, track: HybridTrack, vouched: bool) -> int:
         """The learner's identity for a confirmed track's patch matched this frame.
@@ -310,6 +352,8 @@ class HybridTracker:
         if track.state == CONFIRMED:
             track.memory.clear()
             self.ended.append(track)
+            if track.hits >= self.report_min_hits:
+                self._ended_rates.append(match_rate(track.frames))
 
     def _predict(self, steps: int) -> None:
         """Every live track's motion state ``steps`` frames on."""
@@ -439,8 +483,13 @@ class HybridTracker:
         reported = [(t.track_id, *self._matches(t)) for t in self.tracks()
                     if t.confirmed_at <= self._done]
         # A track needs its evidence to be reported: matches enough (report_min_s), as the
-        # paper erases tracks of under 12 patches.
+        # paper erases tracks of under 12 patches, and matched about as often as the others
+        # (report_match_share).
         reported = [r for r in reported if len(r[1]) >= self.report_min_hits]
+        if c.report_match_share and reported:
+            rates = [match_rate(f) for _, f, _ in reported]
+            often = frequent_enough(rates, rates, c.report_match_share)
+            reported = [r for r, keep in zip(reported, often, strict=True) if keep]
         measured = [track_rows(f, xywh_to_cxcywh(b)) for _, f, b in reported]
         model = self.motion
         if final and c.smooth and c.fit_noise and reported:
