@@ -67,6 +67,12 @@ class HybridConfig:
                 "with no rival track or detection at that overlap: such matches calibrate "
                 "the appearance gate and carry a learner's label on; off: a fixed overlap, "
                 "--hybrid-vouch-iou, which a slow camera or a wobbling detector may not reach"})
+    reid_mutual: bool = field(default=False, metadata={
+        "help": "a confirmed track's pair that overlap does not back (the track coasting, or an "
+                "IoU under --hybrid-min-iou with its prediction) is matched on appearance only "
+                "when track and detection are each other's nearest among the pairs motion and "
+                "the gate allow (the selective buffers' rule); off (the default until it is "
+                "measured on the whole suite): any such pair under the appearance gate"})
     adaptive_gate: bool = field(default=True, metadata={
         "help": "gate appearance relative to recent true-match costs; off: the constant "
                 "--hybrid-gate-prior"})

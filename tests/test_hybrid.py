@@ -17,6 +17,7 @@ from tracker_proc.trackers.hybrid import (
     frequent_enough,
     interpolate_gaps,
     match_rate,
+    mutual_nearest,
     split_by_score,
     vouched_matches,
 )
@@ -197,6 +198,51 @@ def test_an_occluded_track_coasts_on_its_velocity_and_is_reidentified():
     assert [r[0] for r in rows] == list(range(1, 16))  # the gap is filled in the results
     for f, _, x, *_ in rows[2:]:  # smoothed boxes follow the walk, through the gap too
         assert x == pytest.approx(10 + 5 * f, abs=1.0)
+
+
+def test_mutual_nearest_pairs_are_the_lowest_of_their_row_and_column():
+    app = np.array([[0.1, 0.3, 0.5],
+                    [0.2, 0.4, 0.15],
+                    [0.9, 0.9, 0.9]])
+    assert mutual_nearest(app).tolist() == [[True, False, False],
+                                            [False, False, True],
+                                            [False, False, False]]
+    assert mutual_nearest(np.zeros((0, 3))).shape == (0, 3)
+
+
+@pytest.mark.parametrize("mutual", [True, False])
+def test_a_coasting_track_is_reidentified_only_by_its_mutual_nearest(mutual):
+    """Track 1 (appearance e0) is missed for a frame; then a detection in its place looks more
+    like track 2 (0.2 from it, 0.4 from track 1), which stands next to it (within its motion
+    gate) and whose own detection is there as well. Only appearance could link it to the
+    coasting track 1, and appearance says it is nearer 2."""
+    tr = HybridTracker(HybridConfig(reid_mutual=mutual), frame_rate=10)
+    for f in range(1, 6):
+        assert _frame(tr, f, [(0, 100, 50), (1, 104, 50)]) in ([0, 0], [1, 2])
+    _frame(tr, 6, [(1, 104, 50)])
+    boxes = np.array([[100.0, 50, 20, 40], [104, 50, 20, 40]])
+    near_2 = np.zeros(DIM, dtype=np.float32)
+    near_2[:2] = 0.6, 0.8  # cosine distance 0.4 to e0, 0.2 to e1
+    desc = np.stack([near_2, _desc(1)])
+    ids = tr.update(7, boxes, desc, np.zeros((2, 2, 2, 3), np.uint8)).ids.tolist()
+    assert ids == ([0, 2] if mutual else [1, 2])
+    if mutual:  # still coasting, open to a detection that is its own nearest
+        assert next(t for t in tr.live if t.track_id == 1).misses == 2
+        assert _frame(tr, 8, [(0, 100, 50), (1, 104, 50)]) == [1, 2]
+
+
+def test_a_look_alike_out_of_motion_reach_is_no_rival():
+    """As above, but track 2 stands far off, where its motion model cannot reach the detection:
+    the coasting track 1 is the detection's nearest feasible track, and takes it."""
+    tr = HybridTracker(HybridConfig(reid_mutual=True), frame_rate=10)
+    for f in range(1, 6):
+        _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
+    _frame(tr, 6, [(1, 300, 50)])
+    near_2 = np.zeros(DIM, dtype=np.float32)
+    near_2[:2] = 0.6, 0.8
+    ids = tr.update(7, np.array([[100.0, 50, 20, 40], [300, 50, 20, 40]]),
+                    np.stack([near_2, _desc(1)]), np.zeros((2, 2, 2, 3), np.uint8)).ids
+    assert ids.tolist() == [1, 2]
 
 
 def test_fitted_noise_smooths_a_jittered_walk_closer_to_the_truth():

@@ -4,7 +4,9 @@ Per frame, after every track's Kalman prediction:
 
 1. *Confirmed* tracks (followed or lost) and confident detections: a cost that mixes
    appearance (template against descriptor, under an :class:`AdaptiveGate`) and overlap with
-   the predicted box, pairs beyond the motion gate (Mahalanobis) excluded; Hungarian.
+   the predicted box, pairs beyond the motion gate (Mahalanobis) excluded; Hungarian. With
+   ``reid_mutual``, a pair that appearance alone would link (the track coasting, or little
+   overlap) is matched only when the two are each other's nearest.
 2. Confirmed tracks followed until the previous frame, still unmatched, and the detections
    left, confident or not: overlap only (as ByteTrack's second stage; a weak or occluded
    detection is better placed by motion than by its patch).
@@ -171,6 +173,15 @@ def frequent_enough(rates: ArrayLike, typical: ArrayLike, share: float) -> np.nd
     return rates >= share * float(np.median(typical))
 
 
+def mutual_nearest(appearance: np.ndarray) -> np.ndarray:
+    """Which ``(track, detection)`` pairs of an appearance cost matrix are each other's nearest:
+    the lowest cost of their row and of their column (ties included)."""
+    if not appearance.size:
+        return np.zeros(appearance.shape, dtype=bool)
+    return ((appearance <= appearance.min(axis=1, keepdims=True))
+            & (appearance <= appearance.min(axis=0, keepdims=True)))
+
+
 def combined_cost(appearance: np.ndarray, iou: np.ndarray, gate: float, weight: float,
                   ) -> np.ndarray:
     """Appearance and overlap in one cost, each scaled to ``[0, 1]`` at its gate.
@@ -249,7 +260,8 @@ class HybridTracker:
         tentative = [i for i, t in enumerate(self.live) if t.state == TENTATIVE]
 
         # 1. Confirmed tracks, confident detections: appearance and overlap, motion-gated.
-        m1, unmatched, left = self._match(pairs, confirmed, confident.tolist(), appearance=True)
+        m1, unmatched, left = self._match(pairs, confirmed, confident.tolist(), appearance=True,
+                                          mutual=c.reid_mutual)
         # 2. Tracks followed until last frame, by overlap only, with every detection left.
         recent = [t for t in unmatched if self.live[t].misses == 0]
         m2, _, rest = self._match(pairs, recent, sorted(left + weak.tolist()),
@@ -380,16 +392,28 @@ class HybridTracker:
                                                xywh_to_cxcywh(boxes)))
 
     def _match(self, pairs: _Pairs, tracks: list[int], dets: list[int], *, appearance: bool,
-               ) -> tuple[list[tuple[int, int]], list[int], list[int]]:
+               mutual: bool = False) -> tuple[list[tuple[int, int]], list[int], list[int]]:
         """Hungarian matching of ``tracks`` (indices into ``self.live``) with ``dets``; returns
-        matches and what is left of both, as indices of the same kind."""
+        matches and what is left of both, as indices of the same kind. With ``mutual``, a pair
+        that overlap does not back (:meth:`_unbacked`) is matched only when track and
+        detection are each other's nearest in appearance among the block's feasible pairs
+        (:func:`mutual_nearest`)."""
         if not tracks or not dets:
             return [], list(tracks), list(dets)
         block = np.ix_(tracks, dets)
         if appearance:
-            cost = combined_cost(pairs.app[block], pairs.iou[block], self.gate.value,
+            app = pairs.app[block]
+            cost = combined_cost(app, pairs.iou[block], self.gate.value,
                                  self.config.appearance_weight)
             cost[pairs.motion[block] > CHI2_95_4DOF] = _INFEASIBLE
+            if mutual:
+                # Appearance alone links these, and a wrong link swaps identities: without
+                # learning, over the suite, a quarter of such links between pairs that were not
+                # each other's nearest (over every track and detection) were wrong by the
+                # ground truth, 3% of the others. Rivals are the pairs motion and the gate
+                # leave feasible: a look-alike the motion model cannot reach raises no doubt.
+                rivals = np.where(cost < _INFEASIBLE, app, np.inf)
+                cost[self._unbacked(pairs, tracks, dets) & ~mutual_nearest(rivals)] = _INFEASIBLE
             limit = 1.0
         else:
             cost = 1 - pairs.iou[block]
@@ -400,6 +424,12 @@ class HybridTracker:
         found, un_t, un_d = min_cost_matching(cost, limit)
         return ([(tracks[r], dets[k]) for r, k in found], [tracks[r] for r in un_t],
                 [dets[k] for k in un_d])
+
+    def _unbacked(self, pairs: _Pairs, tracks: list[int], dets: list[int]) -> np.ndarray:
+        """Which pairs of the block overlap does not back: the track coasted through the last
+        frame, or its prediction overlaps the detection by less than ``min_iou``."""
+        coasting = np.array([self.live[t].misses > 0 for t in tracks])
+        return coasting[:, None] | (pairs.iou[np.ix_(tracks, dets)] < self.config.min_iou)
 
     def _start(self, box: np.ndarray) -> HybridTrack:
         mean, cov = self.motion.initiate(xywh_to_cxcywh(box))
