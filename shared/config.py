@@ -71,8 +71,9 @@ class HybridConfig:
         "help": "a confirmed track's pair that overlap does not back (the track coasting, or an "
                 "IoU under --hybrid-min-iou with its prediction) is matched on appearance only "
                 "when track and detection are each other's nearest among the pairs motion and "
-                "the gate allow (the selective buffers' rule); off (the default until it is "
-                "measured on the whole suite): any such pair under the appearance gate"})
+                "the gate allow (the selective buffers' rule); off (the default: over the suite it "
+                "traded identity swaps for fragmented tracks, README): any such pair under "
+                "the appearance gate"})
     adaptive_gate: bool = field(default=True, metadata={
         "help": "gate appearance relative to recent true-match costs; off: the constant "
                 "--hybrid-gate-prior"})
