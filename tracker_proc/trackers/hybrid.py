@@ -402,9 +402,8 @@ class HybridTracker:
             return [], list(tracks), list(dets)
         block = np.ix_(tracks, dets)
         if appearance:
-            app = pairs.app[block]
-            cost = combined_cost(app, pairs.iou[block], self.gate.value,
-                                 self.config.appearance_weight)
+            app, iou = pairs.app[block], pairs.iou[block]
+            cost = combined_cost(app, iou, self.gate.value, self.config.appearance_weight)
             cost[pairs.motion[block] > CHI2_95_4DOF] = _INFEASIBLE
             if mutual:
                 # Appearance alone links these, and a wrong link swaps identities: without
@@ -413,7 +412,7 @@ class HybridTracker:
                 # ground truth, 3% of the others. Rivals are the pairs motion and the gate
                 # leave feasible: a look-alike the motion model cannot reach raises no doubt.
                 rivals = np.where(cost < _INFEASIBLE, app, np.inf)
-                cost[self._unbacked(pairs, tracks, dets) & ~mutual_nearest(rivals)] = _INFEASIBLE
+                cost[self._unbacked(tracks, iou) & ~mutual_nearest(rivals)] = _INFEASIBLE
             limit = 1.0
         else:
             cost = 1 - pairs.iou[block]
@@ -425,11 +424,12 @@ class HybridTracker:
         return ([(tracks[r], dets[k]) for r, k in found], [tracks[r] for r in un_t],
                 [dets[k] for k in un_d])
 
-    def _unbacked(self, pairs: _Pairs, tracks: list[int], dets: list[int]) -> np.ndarray:
-        """Which pairs of the block overlap does not back: the track coasted through the last
-        frame, or its prediction overlaps the detection by less than ``min_iou``."""
+    def _unbacked(self, tracks: list[int], iou: np.ndarray) -> np.ndarray:
+        """Which pairs overlap does not back, of ``tracks`` against detections whose IoU with
+        their predictions is ``iou``: the track coasted through the last frame, or the IoU is
+        under ``min_iou``."""
         coasting = np.array([self.live[t].misses > 0 for t in tracks])
-        return coasting[:, None] | (pairs.iou[np.ix_(tracks, dets)] < self.config.min_iou)
+        return coasting[:, None] | (iou < self.config.min_iou)
 
     def _start(self, box: np.ndarray) -> HybridTrack:
         mean, cov = self.motion.initiate(xywh_to_cxcywh(box))
