@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.distance import cosine_distance_np
+from shared.distance import cosine_distance_np, mutual_nearest_neighbours
 
 
 @dataclass
@@ -35,16 +35,6 @@ class Buffer:
     @property
     def full(self) -> bool:
         return len(self.patches) == self.patches.maxlen
-
-
-def mutual_nearest_neighbours(dist: np.ndarray) -> list[tuple[int, int]]:
-    """Pairs ``(row, col)`` where ``col`` is the row's nearest column and ``row`` the column's
-    nearest row. Ties go to the lowest index, so the result is deterministic."""
-    if dist.size == 0:
-        return []
-    best_col = np.argmin(dist, axis=1)
-    best_row = np.argmin(dist, axis=0)
-    return [(r, int(c)) for r, c in enumerate(best_col) if best_row[c] == r]
 
 
 def update_buffers(buffers: list[Buffer], descriptors: np.ndarray, patches: np.ndarray,

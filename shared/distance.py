@@ -5,7 +5,10 @@ Two functions, named after what they take and return:
 * :func:`cosine_distance_np`: numpy, every pair of rows of two matrices, an ``(M, N)`` float64
   matrix (tracker association, learner buffers and negative mining);
 * :func:`paired_cosine_distance_torch`: torch, row ``i`` against row ``i``, a ``(B,)`` tensor
-  that autograd follows (the triplet loss).
+  that autograd follows (the triplet loss);
+
+and :func:`mutual_nearest_neighbours` on such a matrix (the learner's selective buffers, the
+tracker's ``reid_mutual``).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 if TYPE_CHECKING:  # tensors are only used through their methods: no torch import at run time
     import torch
 
-__all__ = ["cosine_distance_np", "paired_cosine_distance_torch"]
+__all__ = ["cosine_distance_np", "mutual_nearest_neighbours", "paired_cosine_distance_torch"]
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -74,3 +77,13 @@ def paired_cosine_distance_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tens
         ``(B,)`` values ``1 - a_i . b_i``, differentiable.
     """
     return 1.0 - (a * b).sum(dim=1)
+
+
+def mutual_nearest_neighbours(dist: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs ``(row, col)`` where ``col`` is the row's nearest column and ``row`` the column's
+    nearest row. Ties go to the lowest index, so the result is deterministic."""
+    if dist.size == 0:
+        return []
+    best_col = np.argmin(dist, axis=1)
+    best_row = np.argmin(dist, axis=0)
+    return [(r, int(c)) for r, c in enumerate(best_col) if best_row[c] == r]

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shared.config import HybridConfig
+from shared.distance import mutual_nearest_neighbours
 from tracker_proc.trackers import FrameTracks, redescribe
 from tracker_proc.trackers.appearance import AdaptiveGate, AppearanceMemory
 from tracker_proc.trackers.hybrid import (
@@ -17,7 +18,6 @@ from tracker_proc.trackers.hybrid import (
     frequent_enough,
     interpolate_gaps,
     match_rate,
-    mutual_nearest,
     split_by_score,
     vouched_matches,
 )
@@ -204,10 +204,8 @@ def test_mutual_nearest_pairs_are_the_lowest_of_their_row_and_column():
     app = np.array([[0.1, 0.3, 0.5],
                     [0.2, 0.4, 0.15],
                     [0.9, 0.9, 0.9]])
-    assert mutual_nearest(app).tolist() == [[True, False, False],
-                                            [False, False, True],
-                                            [False, False, False]]
-    assert mutual_nearest(np.zeros((0, 3))).shape == (0, 3)
+    assert mutual_nearest_neighbours(app) == [(0, 0), (1, 2)]
+    assert mutual_nearest_neighbours(np.zeros((0, 3))) == []
 
 
 @pytest.mark.parametrize("mutual", [True, False])

@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from shared.config import HybridConfig
-from shared.distance import cosine_distance_np
+from shared.distance import cosine_distance_np, mutual_nearest_neighbours
 from tracker_proc.boxes import box_iou
 from tracker_proc.trackers import FrameTracks, Row, frame_tracks
 from tracker_proc.trackers.appearance import AdaptiveGate, AppearanceMemory
@@ -171,15 +171,6 @@ def frequent_enough(rates: ArrayLike, typical: ArrayLike, share: float) -> np.nd
     if not share or not typical.size:
         return np.ones(len(rates), dtype=bool)
     return rates >= share * float(np.median(typical))
-
-
-def mutual_nearest(appearance: np.ndarray) -> np.ndarray:
-    """Which ``(track, detection)`` pairs of an appearance cost matrix are each other's nearest:
-    the lowest cost of their row and of their column (ties included)."""
-    if not appearance.size:
-        return np.zeros(appearance.shape, dtype=bool)
-    return ((appearance <= appearance.min(axis=1, keepdims=True))
-            & (appearance <= appearance.min(axis=0, keepdims=True)))
 
 
 def combined_cost(appearance: np.ndarray, iou: np.ndarray, gate: float, weight: float,
@@ -397,7 +388,7 @@ class HybridTracker:
         matches and what is left of both, as indices of the same kind. With ``mutual``, a pair
         that overlap does not back (:meth:`_unbacked`) is matched only when track and
         detection are each other's nearest in appearance among the block's feasible pairs
-        (:func:`mutual_nearest`)."""
+        (:func:`~shared.distance.mutual_nearest_neighbours`)."""
         if not tracks or not dets:
             return [], list(tracks), list(dets)
         block = np.ix_(tracks, dets)
@@ -411,8 +402,10 @@ class HybridTracker:
                 # each other's nearest (over every track and detection) were wrong by the
                 # ground truth, 3% of the others. Rivals are the pairs motion and the gate
                 # leave feasible: a look-alike the motion model cannot reach raises no doubt.
-                rivals = np.where(cost < _INFEASIBLE, app, np.inf)
-                cost[self._unbacked(tracks, iou) & ~mutual_nearest(rivals)] = _INFEASIBLE
+                nearest = np.zeros(cost.shape, dtype=bool)
+                for r, k in mutual_nearest_neighbours(np.where(cost < _INFEASIBLE, app, np.inf)):
+                    nearest[r, k] = True
+                cost[self._unbacked(tracks, iou) & ~nearest] = _INFEASIBLE
             limit = 1.0
         else:
             cost = 1 - pairs.iou[block]
