@@ -42,6 +42,10 @@ class StreamState:
     tracks: OrderedDict[int, deque] = field(default_factory=OrderedDict)
     last: tuple[int, np.ndarray, np.ndarray, set[int]] | None = field(default=None, repr=False)
     labelled: int = 0  # triplets of the tracker's identities (counted in triplets too)
+    # The most patches its buffers hold, when the stream asked for fewer than the learner's
+    # (seq_start's buffer_length); 0: the learner's.
+    buffer_length: int = 0
+
     def forget(self) -> None:
         """Drop what was learned from the stream's frames so far: buffers and identities."""
         self.buffers, self.tracks, self.last = [], OrderedDict(), None
@@ -121,9 +125,18 @@ class OnlineLearner:
     def stream(self, name: str) -> StreamState:
         return self.streams.setdefault(name, StreamState())
 
-    def start_sequence(self, name: str) -> None:
-        """Forget a stream's buffers: a new sequence shares no objects with the last."""
-        self.streams[name] = StreamState()
+    def start_sequence(self, name: str, buffer_length: int = 0) -> None:
+        """Forget a stream's buffers: a new sequence shares no objects with the last. With
+        ``buffer_length``, its buffers hold at most that many patches (never more than the
+        config's): a slow camera's frames lie further apart in time, so that the paper's 19
+        would put positives far from their anchors and leave short tracks without triplets."""
+        self.streams[name] = StreamState(buffer_length=buffer_length)
+
+    def buffer_length(self, stream: str) -> int:
+        """Patches a full buffer of ``stream`` holds."""
+        asked = self.stream(stream).buffer_length
+        own = self.config.buffer_length
+        return min(asked, own) if asked else own
 
     def drop_stream(self, name: str) -> None:
         self.streams.pop(name, None)
@@ -165,7 +178,7 @@ class OnlineLearner:
             descriptors = self.describe(patches)
             st.describe_s += time.perf_counter() - t0
         st.buffers, newest = update_buffers(st.buffers, descriptors, patches, frame,
-                                            self.config.buffer_length)
+                                            self.buffer_length(stream))
         mined = mine_triplets(st.buffers, newest, descriptors, patches,
                               easy_positives=self.config.easy_positives,
                               random_negatives=self.config.random_negatives, rng=self.rng)
@@ -195,7 +208,7 @@ class OnlineLearner:
         """Self-label triplets from the tracker's identities of the patches of ``frame``, the
         frame last observed on ``stream`` (labels of any other frame are stale: ignored).
 
-        Each identity keeps a buffer of its last ``buffer_length`` patches
+        Each identity keeps a buffer of its last :meth:`buffer_length` patches
         (:func:`~learner_proc.buffers.update_track_buffers`); a full one gives a triplet by
         the paper's rule (:func:`~learner_proc.triplets.mine_labelled_triplets`), unless a
         selective buffer made one of the same positive. The triplets join the pending batch;
@@ -209,7 +222,7 @@ class OnlineLearner:
             raise ValueError(f"{len(labels)} labels for the {len(patches)} patches of frame "
                              f"{frame}")
         st.last = None  # labelled once
-        full = update_track_buffers(st.tracks, labels, patches, self.config.buffer_length,
+        full = update_track_buffers(st.tracks, labels, patches, self.buffer_length(stream),
                                     TRACK_BUFFERS)
         mined = mine_labelled_triplets(full, descriptors, patches, used)
         st.triplets += len(mined)

@@ -440,7 +440,7 @@ class LearnerServer:
         if s.seq is not None:
             raise P.ProtocolError(f"seq_start: sequence {s.seq!r} has not ended")
         s.seq, s.last_frame = msg.seq, 0
-        self.learner.start_sequence(s.hello.stream)
+        self.learner.start_sequence(s.hello.stream, msg.buffer_length)
         busy = [o.hello.stream for o in self.sessions.values() if o is not s and o.seq]
         if msg.reset and busy:
             # The model is shared: resetting it would wipe what the other streams are using.
@@ -514,6 +514,8 @@ class LearnerServer:
                                       model_version=self.learner.version, losses=losses,
                                       skipped=self.learner.skipped - s.skip_mark))
         labelled = f" ({st.labelled} of the tracker's identities)" if st.labelled else ""
+        if st.buffer_length:
+            labelled += f" from buffers of {self.learner.buffer_length(s.hello.stream)} patches"
         self.log(f"{s.hello.stream}/{msg.seq}: {st.frames} frames, {st.triplets} triplets"
                  f"{labelled}, "
                  f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}; "

@@ -123,6 +123,12 @@ class HybridConfig:
         "help": "send the learner the descriptors the tracker computed with each frame, so "
                 "that it builds its selective buffers from them (weights --lag frames older) "
                 "instead of describing every frame again"})
+    buffer_s: float = field(default=19 / 7, metadata={
+        "help": "seconds of a track the learner's buffers span, the paper's 19 patches at "
+                "PETS09's 7 frames/s: below that rate a stream asks for buffers of fewer "
+                "patches, so that a positive lies as far in time from its anchor and tracks "
+                "shorter than 19 frames still give triplets; never more than the learner's 19 "
+                "(more would only take memory); 0: 19 at every rate"})
     label_tracks: bool = field(default=True, metadata={
         "help": "tell the learner which confirmed track each patch belongs to, so that it "
                 "self-labels triplets across the gaps that break its own buffers; a track's "
@@ -133,7 +139,7 @@ class HybridConfig:
     def __post_init__(self) -> None:
         """Refuse values the rules cannot work with, naming the flag (``ValueError``)."""
         at_least = {"min_hits": 1, "memory": 1, "gate_window": 1, "max_lost_s": 0, "gate_k": 0,
-                    "swap_spread": 0, "report_min_s": 0}
+                    "swap_spread": 0, "report_min_s": 0, "buffer_s": 0}
         above_zero = ("gate_prior", "std_position", "std_velocity", "reference_fps")
         fractions = ("appearance_weight", "min_iou", "vouch_iou", "report_match_share")
         for f in fields(self):
@@ -149,3 +155,12 @@ class HybridConfig:
                 raise ValueError(f"{flag} must be > 0, got {value:g}")
             if f.name in fractions and not 0 <= value <= 1:
                 raise ValueError(f"{flag} must lie in [0, 1], got {value:g}")
+
+    def learner_buffer(self, frame_rate: float) -> int:
+        """Patches a stream at ``frame_rate`` asks the learner's buffers to hold, so that they
+        span ``buffer_s`` (at least 2: an anchor and a positive); 0, the learner's own length
+        (:class:`LearnerConfig`), where that is no longer (``seq_start``'s ``buffer_length``)."""
+        if not self.buffer_s:
+            return 0
+        n = max(2, round(self.buffer_s * frame_rate))
+        return n if n < LearnerConfig.buffer_length else 0

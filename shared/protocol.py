@@ -89,6 +89,9 @@ class SeqStart:
     stream: str
     seq: str
     reset: bool = True
+    # Optional (PROTOCOL.md §4 seq_start): the most patches this stream's buffers hold, when
+    # fewer than the learner's own length (a slow camera); 0: the learner's.
+    buffer_length: int = 0
 
 
 @dataclass(frozen=True)
@@ -239,6 +242,7 @@ MESSAGE_TYPES: dict[str, type] = {
 
 # Optional fields added to v1 (§10) that are left out of the header when at their default.
 _OMITTED_AT_DEFAULT: dict[str, tuple[str, ...]] = {"seq_done": ("skipped",),
+                                                    "seq_start": ("buffer_length",),
                                                     "hello": ("descriptors",),
                                                     "welcome": ("descriptors",)}
 
@@ -354,6 +358,17 @@ def _nonneg(h: Mapping[str, Any], key: str, *, lower: int = 0, upper: int = 2**5
     value = _get(h, key, int)
     if not lower <= value <= upper:
         raise ProtocolError(f"{h['type']}: field '{key}' out of range {lower}..{upper}: {value}")
+    return value
+
+
+def _buffer_length(h: Mapping[str, Any]) -> int:
+    """``seq_start``'s optional ``buffer_length``: 0 (absent), or at least 2 patches (an anchor
+    and a positive)."""
+    if "buffer_length" not in h:
+        return 0
+    value = _nonneg(h, "buffer_length")
+    if value == 1:
+        raise ProtocolError("seq_start: field 'buffer_length' must be 0 or at least 2, got 1")
     return value
 
 
@@ -529,7 +544,8 @@ def decode(parts: Sequence[Part]) -> Message:
                        descriptors=_get(h, "descriptors", bool, default=False))
     if kind == "seq_start":
         return SeqStart(stream=_name(h, "stream"), seq=_name(h, "seq"),
-                        reset=_get(h, "reset", bool, default=True))
+                        reset=_get(h, "reset", bool, default=True),
+                        buffer_length=_buffer_length(h))
     if kind == "frame":
         descriptors = None
         if "dim" in h:  # a second buffer: the tracker's descriptors of the patches

@@ -191,7 +191,7 @@ FIELDS: dict[str, dict[str, str]] = {
               "weights": BOOL},
     "welcome": {"stream": NAME, "model": NAME, "patch_size": INT, "norm": NAME,
                 "model_version": INT, "digest": STR, "batch_size": INT, "buffer_length": INT},
-    "seq_start": {"stream": NAME, "seq": NAME, "reset": BOOL},
+    "seq_start": {"stream": NAME, "seq": NAME, "reset": BOOL, "buffer_length": INT},
     "frame": {"stream": NAME, "seq": NAME, "frame": INT, "count": INT, "patch_size": INT,
               "boxes": NUMS},
     "ack": {"stream": NAME, "seq": NAME, "frame": INT, "model_version": INT},
@@ -208,6 +208,7 @@ FIELDS: dict[str, dict[str, str]] = {
     "error": {"code": NAME, "message": STR, "about": STR},
 }
 OPTIONAL = {("hello", "learn"), ("hello", "weights"), ("seq_start", "reset"),
+            ("seq_start", "buffer_length"),
             ("seq_done", "losses"), ("weights", "stream"), ("weights", "seq"),
             ("error", "about")}
 UPPER = {("hello", "patch_size"): P.MAX_PATCH_SIDE, ("frame", "count"): P.MAX_PATCHES,

@@ -506,10 +506,19 @@ def test_a_window_shorter_than_min_samples_still_leaves_the_prior():
     ("gate_prior", 0.0, "--hybrid-gate-prior must be > 0, got 0"),
     ("appearance_weight", 1.5, r"--hybrid-appearance-weight must lie in \[0, 1\], got 1.5"),
     ("max_lost_s", float("nan"), "--hybrid-max-lost-s must be a finite number, got nan"),
+    ("buffer_s", -1.0, "--hybrid-buffer-s must be >= 0, got -1"),
 ])
 def test_config_refuses_values_the_rules_cannot_work_with(field, value, message):
     with pytest.raises(ValueError, match=message):
         HybridConfig(**{field: value})
+
+
+def test_the_learners_buffers_span_the_same_time_at_a_slower_rate():
+    """The paper's 19 patches at 7 frames/s: fewer at a slower camera (never under 2), the
+    learner's own (0) from 7 frames/s up, and always with buffer_s 0."""
+    c = HybridConfig()
+    assert [c.learner_buffer(fps) for fps in (0.1, 1.75, 3.5, 5, 7, 25)] == [2, 5, 10, 14, 0, 0]
+    assert HybridConfig(buffer_s=0).learner_buffer(1.75) == 0
 
 
 def test_interpolate_gaps_fills_only_short_gaps():

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -129,3 +130,19 @@ def test_the_learner_self_labels_from_confirmed_tracks(occluded, tmp_path):
     off = _run("--seq", str(seq), "--out", str(tmp_path / "off"), "--tracker", "hybrid",
                "--no-hybrid-label-tracks", launcher="launch").stderr
     assert "triplets" in off and "of the tracker's identities" not in off, off[-2000:]
+
+
+def test_a_slow_camera_asks_the_learner_for_shorter_buffers(occluded, tmp_path):
+    """At 3 frames/s the paper's 19 patches would span 6 s: the hybrid run asks (seq_start's
+    buffer_length) for the 8 patches that span its 2.7 s (--hybrid-buffer-s), and the learner
+    fills its buffers with that many."""
+    seq, _ = occluded
+    slow = tmp_path / NAME
+    shutil.copytree(seq, slow)
+    info = slow / "seqinfo.ini"
+    info.write_text(re.sub(r"frameRate=\d+", "frameRate=3", info.read_text()))
+    log = _run("--seq", str(slow), "--out", str(tmp_path / "out"), "--tracker", "hybrid",
+               launcher="launch").stderr
+    assert "from buffers of 8 patches" in log, log[-2000:]
+    report = json.loads((tmp_path / "out" / f"{NAME}.run.json").read_text())
+    assert report["learner_buffer"] == 8

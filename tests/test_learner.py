@@ -78,6 +78,30 @@ def test_the_trackers_identities_label_triplets_across_gaps(pretrained):
     assert learner.label("s", 7, []) == 0
 
 
+def test_a_stream_may_ask_for_shorter_buffers(pretrained):
+    """A stream that asked for buffers of 2 (seq_start's buffer_length: a slow camera) gets
+    triplets from its second frame on, its own and its identities', while another stream keeps
+    the learner's 3; a longer ask leaves the learner's, a reset keeps the ask, the next sequence
+    forgets it."""
+    learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=3, batch_size=99),
+                            learn=False)
+    learner.start_sequence("slow", buffer_length=2)
+    learner.start_sequence("long", buffer_length=50)
+    own = {name: [] for name in ("slow", "long", "plain")}
+    for f, p in enumerate(frames(3, 2), start=1):
+        for name in own:
+            own[name].append(learner.observe(name, f, p).triplets)
+    assert own == {"slow": [0, 2, 2], "long": [0, 0, 2], "plain": [0, 0, 2]}
+    assert [learner.buffer_length(n) for n in own] == [2, 3, 3]
+    for f in (5, 7):  # gaps: only the identities bridge them
+        learner.observe("slow", f, next(frames(1, 2, seed=f)))
+        assert learner.label("slow", f, [4, 0]) == (f == 7)
+    learner.reset()
+    assert learner.buffer_length("slow") == 2
+    learner.start_sequence("slow")
+    assert learner.buffer_length("slow") == 3
+
+
 def test_a_crowd_beyond_capacity_keeps_every_identity_it_labels():
     tracks: OrderedDict = OrderedDict()
     patches = np.zeros((6, 2, 2, 3), np.uint8)

@@ -96,6 +96,7 @@ def test_digest_depends_on_names_values_and_shapes():
 @pytest.mark.parametrize("msg", [
     P.Hello(stream="cam1", model="alexnet3", patch_size=227, norm="imagenet"),
     P.SeqStart(stream="cam1", seq="PETS", reset=False),
+    P.SeqStart(stream="cam1", seq="PETS", buffer_length=5),
     P.Ack(stream="cam1", seq="PETS", frame=3, model_version=2),
     P.SeqEnd(stream="cam1", seq="PETS", frames=10),
     P.SeqDone(stream="cam1", seq="PETS", frames=10, triplets=40, batches=2, model_version=3,
@@ -108,6 +109,18 @@ def test_digest_depends_on_names_values_and_shapes():
 ])
 def test_plain_messages_roundtrip(msg):
     assert roundtrip(msg) == msg
+
+
+def test_seq_start_buffer_length_is_optional_and_never_1():
+    """Left out at 0 (a peer that never asks sends the bytes it always did); 1 would make an
+    anchor its own positive."""
+    plain = P.SeqStart(stream="s", seq="q")
+    assert "buffer_length" not in msgpack.unpackb(P.encode(plain)[0])
+    assert roundtrip(plain).buffer_length == 0
+    head = msgpack.unpackb(P.encode(P.SeqStart(stream="s", seq="q", buffer_length=2))[0])
+    assert head["buffer_length"] == 2
+    with pytest.raises(P.ProtocolError, match="'buffer_length' must be 0 or at least 2, got 1"):
+        P.decode([msgpack.packb({**head, "buffer_length": 1})])
 
 
 def test_descriptors_roundtrip():

@@ -101,7 +101,7 @@ def test_deterministic_reconnects_at_a_plus_lag_plus_one_and_resends(ctx, tmp_pa
     box = restart_later(ctx, endpoint, first, version=7)
     link = LearnerLink(endpoint, HELLO, lag=2, timeout=30, context=ctx, reconnect_wait=20)
     link.connect()
-    link.start_sequence("S", reset=False)
+    link.start_sequence("S", reset=False, buffer_length=5)
     link.applied(3)
     due = {}
     for f in range(1, 11):
@@ -120,6 +120,9 @@ def test_deterministic_reconnects_at_a_plus_lag_plus_one_and_resends(ctx, tmp_pa
     second = box["learner"]
     assert [type(m).__name__ for m in second.got[:2]] == ["Hello", "SeqStart"]
     assert second.got[1].reset is False and second.got[1].seq == "S"
+    # The buffers the sequence asked for are asked of the successor too.
+    assert [m.buffer_length for m in first.got + second.got
+            if isinstance(m, P.SeqStart)] == [5, 5]
     assert frames_of(second) == list(range(5, 11))  # 5..7 resent, then the rest
     assert link.stats.resent == 3 and link.stats.reconnects == 1 and done is not None
 

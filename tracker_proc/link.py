@@ -275,6 +275,7 @@ class LearnerLink:
         self._fresh = False  # connections opened since the loss, not yet used
         self._stale = False  # the version numbers in use are an earlier learner's
         self._held = -1  # the newest version taken to be used later (hold()), -1: none
+        self._buffer_length = 0  # the open sequence's seq_start field
 
     @property
     def model_version(self) -> int:
@@ -516,8 +517,8 @@ class LearnerLink:
             else:  # async: the current weights now, not at the next step's push
                 self._send(P.GetWeights(stream=self.hello.stream), block=False)
             if self.seq is not None:
-                self._send(P.SeqStart(stream=self.hello.stream, seq=self.seq, reset=False),
-                           block=blocking)
+                self._send(P.SeqStart(stream=self.hello.stream, seq=self.seq, reset=False,
+                                      buffer_length=self._buffer_length), block=blocking)
                 if blocking:
                     self._wait(lambda: 0 in self._acks, "acknowledgement of seq_start",
                                _Wait(max(deadline - time.monotonic(), 1.0), required=True))
@@ -585,15 +586,19 @@ class LearnerLink:
     # counted as dropped, no weights are due and no summary comes (stats.lost says why), until
     # a reconnection (_try_reconnect).
 
-    def start_sequence(self, seq: str, reset: bool = True) -> None:
+    def start_sequence(self, seq: str, reset: bool = True, buffer_length: int = 0) -> None:
+        """Open sequence ``seq`` (``seq_start``; ``buffer_length``: its field, 0 for the
+        learner's own), asked again of a restarted learner."""
         self._gave_up, self._unacked = False, {}
+        self._buffer_length = buffer_length
         if self._offline:  # a sequence boundary: outside any sequence, a new session
             self.seq = None
             self._try_reconnect(0)
         self.seq, self._acks, self._done, self.frame = seq, {}, None, 0
         self._last_ack, self._held = -1, -1
         try:
-            self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset),
+            self._send(P.SeqStart(stream=self.hello.stream, seq=seq, reset=reset,
+                                  buffer_length=buffer_length),
                        block=self.policy.blocking_sends)
             wait = self.policy.seq_start_wait(self.timeout)
             if wait is not None:

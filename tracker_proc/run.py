@@ -69,6 +69,9 @@ class SequenceReport:
     dropped: int = 0
     resent: int = 0  # frames sent again to a restarted learner
     learner: dict | None = None  # the learner's seq_done summary (the last learner's)
+    # The patches the learner's buffers were asked to hold (seq_start's buffer_length: a slow
+    # camera, HybridConfig.buffer_s); None: the learner's own length.
+    learner_buffer: int | None = None
     # When the learner was lost (died or stalled): the last frame of this sequence it was sent
     # (0: lost before the sequence began), and why. Tracking went on with the weights in use.
     learning_stopped_at: int | None = None
@@ -172,7 +175,11 @@ class SequenceRun:
         if link:
             link.applied(describer.version)  # 0: reset to the pretrained weights
             self._events0 = len(link.stats.events)
-            link.start_sequence(name, reset=True)
+            # A slow camera's hybrid run asks for buffers that span the paper's time.
+            rules = HybridConfig() if config is None else config  # make_tracker's default
+            asked = rules.learner_buffer(frame_rate) if isinstance(rules, HybridConfig) else 0
+            self.report.learner_buffer = asked or None
+            link.start_sequence(name, reset=True, buffer_length=asked)
             s = link.stats
             self._marks = (s.sent, s.dropped, s.resent, s.bytes_sent, len(s.swap_delays_ms))
             self._lost_before = not link.online
