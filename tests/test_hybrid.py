@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.config import HybridConfig
+from shared.config import HybridConfig, TrackerConfig
 from shared.distance import mutual_nearest_neighbours
-from tracker_proc.trackers import FrameTracks, redescribe
+from tracker_proc.trackers import FrameTracks, learner_buffer, redescribe
 from tracker_proc.trackers.appearance import AdaptiveGate, AppearanceMemory
 from tracker_proc.trackers.hybrid import (
     CONFIRMED,
@@ -519,6 +519,8 @@ def test_the_learners_buffers_span_the_same_time_at_a_slower_rate():
     c = HybridConfig()
     assert [c.learner_buffer(fps) for fps in (0.1, 1.75, 3.5, 5, 7, 25)] == [2, 5, 10, 14, 0, 0]
     assert HybridConfig(buffer_s=0).learner_buffer(1.75) == 0
+    # What a run asks: the hybrid default's when no config is given, the paper's never.
+    assert learner_buffer(None, 1.75) == 5 and learner_buffer(TrackerConfig(), 1.75) == 0
 
 
 def test_interpolate_gaps_fills_only_short_gaps():

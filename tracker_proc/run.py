@@ -37,7 +37,7 @@ from tracker_proc.sources import Source
 from tracker_proc.sources.paced import Pace
 from tracker_proc.stopwatch import Stopwatch
 from tracker_proc.swap import StagedSwap
-from tracker_proc.trackers import FrameTracks, Row, make_tracker, redescribe
+from tracker_proc.trackers import FrameTracks, Row, learner_buffer, make_tracker, redescribe
 
 
 @dataclass
@@ -176,8 +176,7 @@ class SequenceRun:
             link.applied(describer.version)  # 0: reset to the pretrained weights
             self._events0 = len(link.stats.events)
             # A slow camera's hybrid run asks for buffers that span the paper's time.
-            rules = HybridConfig() if config is None else config  # make_tracker's default
-            asked = rules.learner_buffer(frame_rate) if isinstance(rules, HybridConfig) else 0
+            asked = learner_buffer(config, frame_rate)
             self.report.learner_buffer = asked or None
             link.start_sequence(name, reset=True, buffer_length=asked)
             s = link.stats

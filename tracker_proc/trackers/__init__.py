@@ -122,6 +122,15 @@ def shares_descriptors(config: TrackerConfig | HybridConfig | None) -> bool:
     return isinstance(config, HybridConfig) and config.share_descriptors
 
 
+def learner_buffer(config: TrackerConfig | HybridConfig | None, frame_rate: float) -> int:
+    """The patches a tracker of this config asks the learner's buffers to hold at
+    ``frame_rate`` (``seq_start``'s ``buffer_length``; 0: the learner's own): the hybrid one's
+    (the default, :meth:`~shared.config.HybridConfig.learner_buffer`); the paper's never asks."""
+    if isinstance(config, TrackerConfig):
+        return 0
+    return (config or HybridConfig()).learner_buffer(frame_rate)
+
+
 def make_tracker(config: TrackerConfig | HybridConfig | None, frame_rate: float,
                  raw_scores: bool | None = None) -> OnlineTracker:
     """The tracker a config is for: the paper's (:class:`~shared.config.TrackerConfig`) or the
