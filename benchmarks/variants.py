@@ -1,13 +1,20 @@
 """PETS09-S2L1 made into a suite of other conditions, to check defaults on data they were not
 chosen on.
 
-    .venv/bin/python benchmarks/variants.py [--src DIR] [--out DIR] [--cases NAME ...]
+    .venv/bin/python benchmarks/variants.py [--src DIR] [--out DIR] [--cases NAME ...] [--draw K]
     .venv/bin/python launch.py --seq out/variants/* --tracker hybrid [--no-learning]
     .venv/bin/python benchmarks/bench_trackers.py --peers --suite out/variants
 
 Writes one MOTChallenge sequence per case under ``--out``, named ``<name>-<CASE>``; each is
 a pure function of the source (fixed seeds, one per case). Ground truth is the source's,
-renumbered or rescaled with the frames where they are. The cases:
+renumbered or rescaled with the frames where they are.
+
+``--draw K`` (K > 0) writes ``<name>-<CASE>-D<K>`` instead: the same condition drawn again,
+the held-out check of a default chosen on draw 0. The random cases take the random stream
+``[seed, K]`` instead of their ``seed``; the subsampled ones start at frame ``1 + K mod step``
+instead of the first; the occluders' schedule is shifted by ``K`` quarters of its 10 s cycle
+(K = 2: gone for the first 5 s, then standing). Resizing and re-encoding have nothing to draw
+and are skipped. The cases:
 
 Frame rate and image
   - ``HALFFPS``: every other frame (frames, detections and ground truth renumbered), at half
@@ -89,9 +96,16 @@ def _same_frames(seq, det: np.ndarray, gt: np.ndarray, root: Path) -> None:
     _seqinfo(root, seq.num_frames, seq.info.frame_rate, seq.info.width, seq.info.height)
 
 
-def subsample(seq, det: np.ndarray, gt: np.ndarray, root: Path, step: int = 2) -> None:
-    """Every ``step``-th frame from the first, renumbered, at the frame rate over ``step``."""
-    keep = np.arange(1, seq.num_frames + 1, step)
+def _rng(seed: int, draw: int) -> np.random.Generator:
+    """A case's random stream: its own ``seed`` at draw 0, an independent one per other draw."""
+    return np.random.default_rng([seed, draw] if draw else seed)
+
+
+def subsample(seq, det: np.ndarray, gt: np.ndarray, root: Path, step: int = 2,
+              draw: int = 0) -> None:
+    """Every ``step``-th frame from frame ``1 + draw mod step``, renumbered, at the frame rate
+    over ``step``."""
+    keep = np.arange(1 + draw % step, seq.num_frames + 1, step)
     renumber = {int(f): i for i, f in enumerate(keep, 1)}
     (root / "img1").mkdir(parents=True, exist_ok=True)
     for f, i in renumber.items():
@@ -139,32 +153,36 @@ def _jittered(rows: np.ndarray, rng: np.random.Generator, sd: float) -> np.ndarr
     return rows[(rows[:, 4] > 0) & (rows[:, 5] > 0)]
 
 
-def weak_detector(seq, det: np.ndarray, gt: np.ndarray, root: Path) -> None:
+def weak_detector(seq, det: np.ndarray, gt: np.ndarray, root: Path, draw: int = 0) -> None:
     """A quarter of the detections dropped at random, the rest jittered by 5% (seed 0)."""
-    rng = np.random.default_rng(0)
+    rng = _rng(0, draw)
     rows = det[rng.random(len(det)) >= 0.25]
     _same_frames(seq, det=_jittered(rows, rng, 0.05), gt=gt, root=root)
 
 
-def jitter(seq, det: np.ndarray, gt: np.ndarray, root: Path, sd: float = 0.10) -> None:
+def jitter(seq, det: np.ndarray, gt: np.ndarray, root: Path, sd: float = 0.10,
+           draw: int = 0) -> None:
     """Every detection kept, its box jittered by ``sd`` of its size (seed 1)."""
-    _same_frames(seq, _jittered(det, np.random.default_rng(1), sd), gt, root)
+    _same_frames(seq, _jittered(det, _rng(1, draw), sd), gt, root)
 
 
-def drop_random(seq, det: np.ndarray, gt: np.ndarray, root: Path, p: float = 0.4) -> None:
+def drop_random(seq, det: np.ndarray, gt: np.ndarray, root: Path, p: float = 0.4,
+                draw: int = 0) -> None:
     """Each detection dropped with probability ``p`` (seed 2)."""
-    keep = np.random.default_rng(2).random(len(det)) >= p
+    keep = _rng(2, draw).random(len(det)) >= p
     _same_frames(seq, det[keep], gt, root)
 
 
 def occluder_bands(width: int, frames: np.ndarray, fps: float, stand_s: float = 5.0,
-                   ) -> list[tuple[float, float]]:
+                   draw: int = 0) -> list[tuple[float, float]]:
     """The ``[x1, x2)`` pixel columns of the DROPOCCLUDER bands standing at each of ``frames``
-    (1-based): one list for all frames, empty where they are gone."""
+    (1-based): one list for all frames, empty where they are gone; ``draw`` shifts the
+    schedule by that many half-stands (quarters of its cycle)."""
     half = width / 24  # bands of a twelfth of the width
     bands = [(c - half, c + half) for c in (width / 3, 2 * width / 3)]
     period = max(1, round(stand_s * fps))
-    standing = ((np.asarray(frames) - 1) // period) % 2 == 0
+    shift = draw * period // 2
+    standing = ((np.asarray(frames) - 1 + shift) // period) % 2 == 0
     return [bands if s else [] for s in np.atleast_1d(standing)]
 
 
@@ -177,12 +195,12 @@ def _covered(rows: np.ndarray, bands: list[tuple[float, float]]) -> np.ndarray:
     return hidden
 
 
-def drop_occluder(seq, det: np.ndarray, gt: np.ndarray, root: Path) -> None:
+def drop_occluder(seq, det: np.ndarray, gt: np.ndarray, root: Path, draw: int = 0) -> None:
     """Detections removed behind two vertical bands standing in turns of 5 s, painted on the
     frames while they stand (no randomness)."""
     (root / "img1").mkdir(parents=True, exist_ok=True)
     frames = np.arange(1, seq.num_frames + 1)
-    bands = occluder_bands(seq.info.width, frames, seq.info.frame_rate)
+    bands = occluder_bands(seq.info.width, frames, seq.info.frame_rate, draw=draw)
     keep = np.ones(len(det), dtype=bool)
     for f, standing in zip(frames, bands, strict=True):
         dst = root / "img1" / f"{f:06d}.jpg"
@@ -210,10 +228,10 @@ def _false_box(rng: np.random.Generator, det: np.ndarray, width: int, height: in
 
 
 def false_positives(det: np.ndarray, length: int, width: int, height: int,
-                    seed: int = 3) -> np.ndarray:
+                    seed: int = 3, draw: int = 0) -> np.ndarray:
     """The FALSEPOS false positives: ``frame, -1, x, y, w, h, latent, -1, -1, -1`` rows of
     short drifting tracklets and static background boxes (module docstring), by frame."""
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed, draw)
     boxes: list[tuple[int, np.ndarray]] = []
     for f in range(1, length + 1):  # short tracklets
         for _ in range(rng.poisson(0.4)):
@@ -239,9 +257,10 @@ def raw_scores(latent: np.ndarray) -> np.ndarray:
     return lo + (hi - lo) * latent
 
 
-def with_false_positives(seq, det: np.ndarray, gt: np.ndarray, root: Path) -> None:
+def with_false_positives(seq, det: np.ndarray, gt: np.ndarray, root: Path,
+                         draw: int = 0) -> None:
     """The detections and the FALSEPOS false positives, their scores raw."""
-    fp = false_positives(det, seq.num_frames, seq.info.width, seq.info.height)
+    fp = false_positives(det, seq.num_frames, seq.info.width, seq.info.height, draw=draw)
     rows = np.concatenate([det, fp])
     rows = rows[np.argsort(rows[:, 0], kind="stable")]
     rows[:, 6] = raw_scores(rows[:, 6])
@@ -261,6 +280,9 @@ CASES: dict[str, Callable] = {
     "FALSEPOS": with_false_positives,
 }
 
+#: The cases with nothing to draw again (no randomness, no schedule): one sequence each.
+FIXED = ("HALFSIZE", "LOWRES", "JPEG20")
+
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -269,16 +291,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", nargs="+", metavar="CASE", type=str.upper,
                    choices=list(CASES), default=list(CASES),
                    help=f"which to write (default: all): {', '.join(CASES)}")
+    p.add_argument("--draw", type=int, default=0, metavar="K",
+                   help="K > 0: the cases drawn again, written as <name>-<CASE>-D<K> (module "
+                        "docstring); the cases with nothing to draw are skipped")
     args = p.parse_args(argv)
+    if args.draw < 0:
+        p.error(f"--draw {args.draw}: a draw is 0 or more")
     seq = load_sequence(args.src)
     if seq.gt_path is None:
         p.error(f"{args.src}: no gt/gt.txt to score the variants with")
     det, gt = read_mot_file(seq.root / "det" / "det.txt"), read_mot_file(seq.gt_path)
     for case in args.cases:
-        root = args.out / f"{seq.name}-{case}"
+        if args.draw and case in FIXED:
+            print(f"{case}: nothing to draw again, skipped", flush=True)
+            continue
+        root = args.out / (f"{seq.name}-{case}" + (f"-D{args.draw}" if args.draw else ""))
         if root.exists():
             shutil.rmtree(root)
-        CASES[case](seq, det, gt, root)
+        CASES[case](seq, det, gt, root, **({"draw": args.draw} if args.draw else {}))
         print(root, flush=True)
     return 0
 
