@@ -305,8 +305,8 @@ def _row(mode: str, reps: list[dict]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "stage", "swap",
-          "redescribe")
+STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "camera_wait",
+          "stage", "swap", "redescribe")
 
 
 def table(runs: dict[str, list[dict]]) -> str:

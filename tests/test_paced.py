@@ -92,3 +92,30 @@ def test_a_realtime_run_says_which_frames_it_skipped(tmp_path):
                               "--realtime"], env=env, capture_output=True, text=True,
                              timeout=120)
     assert refused.returncode == 2 and "needs --mode async" in refused.stderr
+
+
+@pytest.mark.slow
+def test_a_frame_waiting_for_the_camera_is_not_counted_as_its_own_time(tmp_path):
+    import json
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tools.synth import make_sequence
+
+    root = Path(__file__).resolve().parent.parent
+    seq = make_sequence(tmp_path / "data", name="SLOW", num_frames=6, seed=1)
+    info = seq / "seqinfo.ini"  # a camera far slower than the tracker: it waits 0.5 s a frame
+    info.write_text(re.sub(r"frameRate=\S+", "frameRate=2", info.read_text()))
+    run = subprocess.run([sys.executable, str(root / "launch.py"), "--seq", str(seq), "--out",
+                          str(tmp_path / "out"), "--no-learning", "--realtime", "--threads", "1"],
+                         env=dict(os.environ, PYTHONPATH=str(root)), capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rep = json.loads((tmp_path / "out" / "SLOW.run.json").read_text())
+    assert rep["frames_skipped"] == 0
+    waited_ms = rep["stage_ms"]["camera_wait"] * rep["tracked"]
+    assert waited_ms > 2000  # five waits of up to 500 ms, less the frames' own work
+    assert rep["frame_ms"]["p50"] < 400  # the work, not the 500 ms between frames

@@ -162,7 +162,9 @@ class SequenceRun:
                                      precision=describer.precision,
                                      invalid_boxes=skipped.get("invalid_boxes", 0),
                                      rows_beyond_end=skipped.get("rows_beyond_end", 0))
-        self.watch = Stopwatch(waits=("learner_wait",))
+        # A frame's own time leaves out what it waited for: the learner's ack (deterministic)
+        # and, with --realtime, the camera's next frame.
+        self.watch = Stopwatch(waits=("learner_wait", "camera_wait"))
         self._base_version: int | None = None  # the weights of the reset: steps count from them
         # The identities of a frame's patches are known once it is associated, after it was
         # sent: they go with the next frame sent (--hybrid-label-tracks).
@@ -429,7 +431,12 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     # A built-in detector (video, camera) is a stage of its own; a det.txt lookup is not timed.
     detect = (lambda: watch("detect")) if seq.detects else contextlib.nullcontext
-    pace = Pace(seq.info.frame_rate) if realtime and not seq.live else None
+    pace = None
+    if realtime and not seq.live:
+        def wait_for_camera(seconds: float) -> None:
+            with watch("camera_wait"):
+                time.sleep(seconds)
+        pace = Pace(seq.info.frame_rate, sleep=wait_for_camera)
     try:
         bar = _frames(seq, n_frames, progress, pace)
         for frame in bar:
