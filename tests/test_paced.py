@@ -60,9 +60,9 @@ def test_the_hybrid_tracker_coasts_through_skipped_frames():
     assert [r[0] for r in rows] == list(range(1, 11))
 
 
-@pytest.mark.slow
-def test_a_realtime_run_says_which_frames_it_skipped(tmp_path):
-    import json
+def _realtime_run(tmp_path, name: str, num_frames: int, fps: float):
+    """A ``--no-learning --realtime`` run of a synthetic sequence whose camera gives ``fps``
+    frames a second: the finished process and the environment it ran in."""
     import os
     import re
     import subprocess
@@ -72,13 +72,26 @@ def test_a_realtime_run_says_which_frames_it_skipped(tmp_path):
     from tools.synth import make_sequence
 
     root = Path(__file__).resolve().parent.parent
-    seq = make_sequence(tmp_path / "data", name="FAST", num_frames=40, seed=1)
-    info = seq / "seqinfo.ini"  # a camera far quicker than the tracker: frames must be skipped
-    info.write_text(re.sub(r"frameRate=\S+", "frameRate=200", info.read_text()))
+    seq = make_sequence(tmp_path / "data", name=name, num_frames=num_frames, seed=1)
+    info = seq / "seqinfo.ini"
+    info.write_text(re.sub(r"frameRate=\S+", f"frameRate={fps:g}", info.read_text()))
     env = dict(os.environ, PYTHONPATH=str(root))
     run = subprocess.run([sys.executable, str(root / "launch.py"), "--seq", str(seq), "--out",
                           str(tmp_path / "out"), "--no-learning", "--realtime", "--threads", "1"],
                          env=env, capture_output=True, text=True, timeout=600)
+    return run, seq, env
+
+
+@pytest.mark.slow
+def test_a_realtime_run_says_which_frames_it_skipped(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    # a camera far quicker than the tracker: frames must be skipped
+    run, seq, env = _realtime_run(tmp_path, "FAST", num_frames=40, fps=200)
     assert run.returncode == 0, run.stderr[-2000:]
     rep = json.loads((tmp_path / "out" / "FAST.run.json").read_text())
     assert rep["frames_skipped"] > 0 and rep["tracked"] + rep["frames_skipped"] == rep["frames"]
@@ -97,22 +110,9 @@ def test_a_realtime_run_says_which_frames_it_skipped(tmp_path):
 @pytest.mark.slow
 def test_a_frame_waiting_for_the_camera_is_not_counted_as_its_own_time(tmp_path):
     import json
-    import os
-    import re
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    from tools.synth import make_sequence
-
-    root = Path(__file__).resolve().parent.parent
-    seq = make_sequence(tmp_path / "data", name="SLOW", num_frames=6, seed=1)
-    info = seq / "seqinfo.ini"  # a camera far slower than the tracker: it waits 0.5 s a frame
-    info.write_text(re.sub(r"frameRate=\S+", "frameRate=2", info.read_text()))
-    run = subprocess.run([sys.executable, str(root / "launch.py"), "--seq", str(seq), "--out",
-                          str(tmp_path / "out"), "--no-learning", "--realtime", "--threads", "1"],
-                         env=dict(os.environ, PYTHONPATH=str(root)), capture_output=True,
-                         text=True, timeout=600)
+    # a camera far slower than the tracker: it waits 0.5 s a frame
+    run, _, _ = _realtime_run(tmp_path, "SLOW", num_frames=6, fps=2)
     assert run.returncode == 0, run.stderr[-2000:]
     rep = json.loads((tmp_path / "out" / "SLOW.run.json").read_text())
     assert rep["frames_skipped"] == 0
