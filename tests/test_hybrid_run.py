@@ -146,3 +146,22 @@ def test_a_slow_camera_asks_the_learner_for_shorter_buffers(occluded, tmp_path):
     assert "from buffers of 8 patches" in log, log[-2000:]
     report = json.loads((tmp_path / "out" / f"{NAME}.run.json").read_text())
     assert report["learner_buffer"] == 8
+
+
+def test_a_paced_run_redescribes_in_the_wait_for_the_camera(occluded, tmp_path):
+    """``--realtime`` with learning: a staged swap is re-described, and the heap trimmed after
+    it, while the loop waits for the camera's next frame (``idle_work``), not on a worker
+    thread beside the frames and not on the frame's path (no ``trim`` stage)."""
+    seq, _ = occluded
+    slow = tmp_path / NAME
+    shutil.copytree(seq, slow)
+    info = slow / "seqinfo.ini"
+    # 3 frames/s: 15 s for the learner's first steps to come back, even on a slow CPU in fp32
+    info.write_text(re.sub(r"frameRate=\d+", "frameRate=3", info.read_text()))
+    _run("--seq", str(slow), "--out", str(tmp_path / "out"), "--tracker", "hybrid",
+         "--mode", "async", "--realtime", launcher="launch")
+    report = json.loads((tmp_path / "out" / f"{NAME}.run.json").read_text())
+    assert [s for s in report["swaps"] if s["version"] > 0]  # learned weights in use
+    stages = report["stage_ms"]
+    assert stages["idle_work"] > 0 and stages["stage"] > 0
+    assert "trim" not in stages and "redescribe" not in stages

@@ -7,6 +7,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from shared import protocol as P
 from shared.config import HybridConfig
@@ -107,3 +108,81 @@ def test_weights_already_in_use_stage_nothing():
         staged = StagedSwap(describer, tr, weights(0), 2, worker)
         assert not staged.changed and staged.ready() and not staged.commit()
     assert describer.calls == []
+
+
+class StepClock:
+    """Time that moves only when work is done: ``cost`` seconds per item described."""
+
+    def __init__(self, cost: float) -> None:
+        self.now, self.cost = 0.0, cost
+
+    def __call__(self) -> float:
+        return self.now
+
+    def describe(self, items: np.ndarray) -> np.ndarray:
+        self.now += self.cost * len(items)
+        return items * 2
+
+
+def test_an_idle_worker_works_in_slices_that_fit_the_wait():
+    from tracker_proc.swap import IdleWorker
+
+    clock = StepClock(cost=0.01)
+    worker = IdleWorker(clock=clock)
+    first = worker.submit(clock.describe, np.arange(3.0))
+    second = worker.submit(clock.describe, np.arange(10.0, 16.0))
+    assert not first.done()  # nothing runs until the loop is idle
+    left = worker.work_for(0.035)  # one item to measure, then the two that fit
+    assert first.done() and not second.done()
+    assert clock.now == pytest.approx(0.03) and left == pytest.approx(0.005)
+    assert worker.work_for(0.005) == pytest.approx(0.005)  # under one item: nothing begun
+    worker.work_for(0.02)
+    assert clock.now == pytest.approx(0.05)
+    np.testing.assert_array_equal(second.result(), np.arange(20.0, 32.0, 2))  # the rest, now
+    assert clock.now == pytest.approx(0.09)
+    np.testing.assert_array_equal(first.result(), [0.0, 2.0, 4.0])
+
+
+def test_a_result_asked_for_first_finishes_the_jobs_queued_before_it():
+    from tracker_proc.swap import IdleWorker
+
+    clock = StepClock(cost=0.01)
+    worker = IdleWorker(clock=clock)
+    first = worker.submit(clock.describe, np.arange(4.0))
+    second = worker.submit(clock.describe, np.arange(2.0))
+    np.testing.assert_array_equal(second.result(), [0.0, 2.0])
+    assert first.done() and clock.now == pytest.approx(0.06)
+
+
+def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
+    from tracker_proc.swap import IdleWorker
+
+    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
+    for f in range(1, 4):
+        frame(tr, f)
+    describer = FakeDescriber()
+    describer.release.set()
+    worker = IdleWorker()
+    staged = StagedSwap(describer, tr, weights(5), 4, worker)
+    frame(tr, 4)
+    staged.handover()
+    assert not staged.ready() and describer.calls == []  # the loop was never idle
+    worker.work_for(60.0)
+    assert staged.ready() and describer.calls[0] == 1  # the first slice measures one patch
+    assert sum(describer.calls) == 8
+    assert staged.commit() and describer.active_k == 5
+
+
+def test_an_abandoned_swap_drops_what_the_idle_worker_had_not_done():
+    from tracker_proc.swap import IdleWorker
+
+    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
+    for f in range(1, 4):
+        frame(tr, f)
+    describer = FakeDescriber()
+    describer.release.set()
+    worker = IdleWorker()
+    staged = StagedSwap(describer, tr, weights(5), 4, worker)
+    staged.abandon()
+    worker.work_for(60.0)
+    assert describer.calls == [] and describer.active_k == 0

@@ -36,7 +36,7 @@ from tracker_proc.sinks.online import OnlineRows
 from tracker_proc.sources import Source
 from tracker_proc.sources.paced import Pace
 from tracker_proc.stopwatch import Stopwatch
-from tracker_proc.swap import StagedSwap
+from tracker_proc.swap import IdleWorker, StagedSwap
 from tracker_proc.trackers import FrameTracks, Row, learner_buffer, make_tracker, redescribe
 
 
@@ -147,13 +147,17 @@ class SequenceRun:
     skipped : detection rows the source left out, by reason (``run.json``)
     raw_scores : the detector's scores are not probabilities (the hybrid tracker calibrates
         them); None: the tracker tells from the scores it sees
+    paced : frames come at a camera's pace and the caller hands the run its waits for the next
+        frame (:meth:`idle`): a staged swap is re-described in them, on the caller's thread,
+        rather than on a worker thread that competes with the frames for the cores, and the
+        heap is trimmed after a swap there too
     """
 
     def __init__(self, name: str, describer: HotSwapDescriber, *,
                  config: TrackerConfig | HybridConfig | None = None, frame_rate: float = 30.0,
                  link: LearnerLink | None = None, sinks: Seq[Sink] = (),
                  skipped: dict[str, int] | None = None, raw_scores: bool | None = None,
-                 ) -> None:
+                 paced: bool = False) -> None:
         self.describer, self.link, self.sinks = describer, link, list(sinks)
         self.patch_size = arch_spec(describer.arch).patch_size
         self.tracker = make_tracker(config, frame_rate, raw_scores)
@@ -163,15 +167,17 @@ class SequenceRun:
                                      invalid_boxes=skipped.get("invalid_boxes", 0),
                                      rows_beyond_end=skipped.get("rows_beyond_end", 0))
         # A frame's own time leaves out what it waited for: the learner's ack (deterministic)
-        # and, with --realtime, the camera's next frame.
-        self.watch = Stopwatch(waits=("learner_wait", "camera_wait"))
+        # and, with --realtime, the camera's next frame (the work done in that wait included).
+        self.watch = Stopwatch(waits=("learner_wait", "camera_wait", "idle_work"))
         self._base_version: int | None = None  # the weights of the reset: steps count from them
         # The identities of a frame's patches are known once it is associated, after it was
         # sent: they go with the next frame sent (--hybrid-label-tracks).
         self._labels: tuple[int, list[int]] | None = None
         self._incoming: Weights | None = None  # weights taken, to stage once nothing is
         self._staged: StagedSwap | None = None
-        self._worker: ThreadPoolExecutor | None = None  # re-describes staged swaps
+        self._paced = paced
+        self._trim_due = False  # paced: the heap is trimmed in the next wait for the camera
+        self._worker: ThreadPoolExecutor | IdleWorker | None = None  # re-describes staged swaps
         if describer.reset():
             self.report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
         if link:
@@ -266,7 +272,8 @@ class SequenceRun:
             weights, self._incoming, worked = self._incoming, None, True
             if spread:
                 if self._worker is None:
-                    self._worker = ThreadPoolExecutor(1, thread_name_prefix="redescribe")
+                    self._worker = (IdleWorker() if self._paced else
+                                    ThreadPoolExecutor(1, thread_name_prefix="redescribe"))
                 with self.watch("stage"):  # loaded into the spare model, handed to the worker
                     self._staged = StagedSwap(self.describer, self.tracker, weights, frame,
                                               self._worker)
@@ -283,6 +290,20 @@ class SequenceRun:
                 self._in_use(frame, weights, changed)
         return worked
 
+    def idle(self, seconds: float) -> float:
+        """The caller has ``seconds`` to wait before the next frame arrives (``paced``): the
+        heap is trimmed after a swap, and a staged swap re-described, in them; returns the
+        seconds still to wait."""
+        if not (self._trim_due or isinstance(self._worker, IdleWorker)):
+            return seconds
+        with self.watch("idle_work"):
+            deadline = time.perf_counter() + seconds
+            if self._trim_due:
+                release_free_memory()
+                self._trim_due = False
+            left = max(0.0, deadline - time.perf_counter())
+            return self._worker.work_for(left) if isinstance(self._worker, IdleWorker) else left
+
     def _in_use(self, frame: int, weights, changed: bool, staged: int | None = None) -> None:
         """The weights are in use from ``frame`` on: the link told, the swap recorded."""
         self.link.applied(self.describer.version)
@@ -293,8 +314,11 @@ class SequenceRun:
         if staged is not None:
             entry["staged"] = staged
         self.report.swaps.append(entry)
-        with self.watch("trim"):  # a swap's temporaries would fragment the heap
-            release_free_memory()
+        if self._paced:
+            self._trim_due = True  # off the frame's path: in the wait for the camera
+        else:
+            with self.watch("trim"):  # a swap's temporaries would fragment the heap
+                release_free_memory()
 
     def _let_go(self) -> None:
         """The sequence is over: a swap still staged is never put in use, and the worker goes
@@ -423,19 +447,21 @@ def track_sequence(seq: Source, describer: HotSwapDescriber, out_dir: Path, *,
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     online = OnlineRows(out_dir / f"{seq.name}.online.txt")
+    paced = realtime and not seq.live
     run = SequenceRun(seq.name, describer, config=config, frame_rate=seq.info.frame_rate,
                       link=link, sinks=[online, *sinks], skipped=seq.skipped,
-                      raw_scores=seq.raw_scores)
+                      raw_scores=seq.raw_scores, paced=paced)
     report, watch = run.report, run.watch
     report.online = str(online.path)
     n_frames = seq.num_frames if max_frames is None else min(max_frames, seq.num_frames)
     # A built-in detector (video, camera) is a stage of its own; a det.txt lookup is not timed.
     detect = (lambda: watch("detect")) if seq.detects else contextlib.nullcontext
     pace = None
-    if realtime and not seq.live:
+    if paced:
         def wait_for_camera(seconds: float) -> None:
+            left = run.idle(seconds)  # a staged swap's re-describing first
             with watch("camera_wait"):
-                time.sleep(seconds)
+                time.sleep(left)
         pace = Pace(seq.info.frame_rate, sleep=wait_for_camera)
     try:
         bar = _frames(seq, n_frames, progress, pace)

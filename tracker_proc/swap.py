@@ -17,10 +17,19 @@ came, then each frame's new patches), so the descriptors do not depend on the wo
   frame's patches but the last frame's, which the loop then waits for (a frame's patches, a
   frame's describing at most). Waiting for the worker to be done with everything would never
   end while frames come faster than it describes: each frame hands it more.
+
+The worker is a thread (:class:`~concurrent.futures.ThreadPoolExecutor`), or, for a source
+paced like a camera (``--realtime``), an :class:`IdleWorker`: the frame loop itself, describing
+in the time it would otherwise sleep until the next frame arrives. A thread competes with the
+frames for the cores (on two cores the learner holds one), and a frame that then takes longer
+than the camera's period makes the camera's next frame be skipped.
 """
 
 from __future__ import annotations
 
+import time
+from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
@@ -39,16 +48,16 @@ class StagedSwap:
     tracker : whose kept patches are re-described (:meth:`OnlineTracker.kept`)
     weights : the new weights
     frame : the frame they were staged before
-    worker : a one-thread executor the descriptions run on
+    worker : a one-thread executor the descriptions run on, or an :class:`IdleWorker`
     """
 
     def __init__(self, describer: HotSwapDescriber, tracker: OnlineTracker, weights: Weights,
-                 frame: int, worker: ThreadPoolExecutor) -> None:
+                 frame: int, worker: ThreadPoolExecutor | IdleWorker) -> None:
         self.describer, self.tracker, self.weights = describer, tracker, weights
         self.frame = frame
         self.changed = describer.stage(weights.tensors, weights.version, weights.digest)
         self._worker = worker
-        self._jobs: list[tuple[list[int], Future]] = []
+        self._jobs: list[tuple[list[int], Future | SlicedJob]] = []
         self._last_key = 0
         self.described = 0  # patches handed to the worker
         self.handover()
@@ -84,7 +93,108 @@ class StagedSwap:
         return True
 
     def abandon(self) -> None:
-        """Never put in use (the sequence ended first): let the worker finish with the spare
-        model before anything else loads it."""
+        """Never put in use (the sequence ended first): what the worker has not begun is
+        dropped, and what it has is let finish with the spare model before anything else
+        loads it."""
         for _, job in self._jobs:
-            job.exception()  # waits; an error there concerns nobody now
+            if not job.cancel():
+                job.exception()  # waits; an error there concerns nobody now
+
+
+class IdleWorker:
+    """Runs what is submitted on the frame loop's own thread, only when the loop would
+    otherwise wait (:meth:`work_for`), in slices that fit the time left: work that never
+    competes with a frame for the cores. Used in place of a one-thread executor by
+    :class:`StagedSwap`.
+
+    A slice's size comes from the last slice's time per item, so a wait is overrun by about one
+    item's time at most. A job whose result is asked for is finished at once (the loop waits
+    for it then, as it would for a thread).
+
+    Parameters
+    ----------
+    clock : seconds, for tests (default: :func:`time.perf_counter`)
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+        self._clock = clock
+        self._queue: deque[SlicedJob] = deque()
+        self.item_seconds: float | None = None  # the last slice's time per item
+
+    def submit(self, fn: Callable[[np.ndarray], np.ndarray], items: np.ndarray) -> SlicedJob:
+        """Queue ``fn`` over ``items`` (a batch along the first axis, ``fn`` row-wise)."""
+        job = SlicedJob(self, fn, items)
+        self._queue.append(job)
+        return job
+
+    def work_for(self, seconds: float) -> float:
+        """Work through the queue, in order, for up to ``seconds``; returns the seconds left."""
+        deadline = self._clock() + seconds
+        while self._queue:
+            left = deadline - self._clock()
+            per_item = self.item_seconds
+            if per_item is None:
+                n = 1  # nothing measured yet: one item tells
+            elif left < per_item:
+                break
+            else:
+                n = int(left // per_item)
+            self._slice(self._queue[0], n)
+        return max(0.0, deadline - self._clock())
+
+    def _slice(self, job: SlicedJob, n: int) -> None:
+        began = self._clock()
+        done = job.run(n)
+        if done:
+            self.item_seconds = (self._clock() - began) / done
+        if job.done():
+            self._queue.remove(job)
+
+    def finish(self, job: SlicedJob) -> None:
+        """Run what ``job`` has left, now (after the jobs queued before it: they are the
+        memory's descriptions and must not be left behind)."""
+        while not job.done():
+            self._slice(self._queue[0], len(self._queue[0].items))
+
+    def shutdown(self, wait: bool = True) -> None:
+        """Drop what was not done (nothing runs behind the loop's back: nothing to wait for)."""
+        for job in self._queue:
+            job.cancel()
+        self._queue.clear()
+
+
+class SlicedJob:
+    """One batch given to an :class:`IdleWorker`, described a slice at a time; answers
+    ``done``, ``result``, ``cancel`` and ``exception`` as a :class:`~concurrent.futures.Future`
+    does for :class:`StagedSwap`."""
+
+    def __init__(self, worker: IdleWorker, fn: Callable[[np.ndarray], np.ndarray],
+                 items: np.ndarray) -> None:
+        self.worker, self.fn, self.items = worker, fn, items
+        self._parts: list[np.ndarray] = []
+        self._next = 0
+        self._cancelled = False
+
+    def run(self, n: int) -> int:
+        """Describe the next ``n`` items (fewer at the end); returns how many were."""
+        part = self.items[self._next:self._next + max(1, n)]
+        if len(part) and not self._cancelled:
+            self._parts.append(self.fn(part))
+            self._next += len(part)
+        return len(part)
+
+    def done(self) -> bool:
+        return self._cancelled or self._next >= len(self.items)
+
+    def result(self) -> np.ndarray:
+        if self._cancelled:
+            raise RuntimeError("the job was cancelled")
+        self.worker.finish(self)
+        return np.concatenate(self._parts)
+
+    def cancel(self) -> bool:
+        self._cancelled = True
+        return True
+
+    def exception(self) -> BaseException | None:
+        return None
