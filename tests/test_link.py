@@ -87,6 +87,45 @@ def test_deterministic_link_applies_the_acknowledged_version(tmp_path, push_v2):
     ctx.term()
 
 
+class SlowFirstAck(FakeLearner):
+    """The ack of frame 1 comes 0.3 s late."""
+
+    def send(self, ident, msg):
+        if isinstance(msg, P.Ack) and msg.frame == 1:
+            time.sleep(0.3)
+        super().send(ident, msg)
+
+
+def test_a_deterministic_wait_does_the_callers_work_until_none_is_left(tmp_path):
+    """weights_due's ``idle``: called between looks at the socket while the ack is awaited, as
+    long as it says work is left; then the wait blocks as before."""
+    ctx = zmq.Context()
+    endpoint = f"ipc://{tmp_path}/l.sock"
+    fake = SlowFirstAck(ctx, endpoint)
+    fake.start()
+    link = LearnerLink(endpoint, HELLO, mode="deterministic", lag=1, timeout=10, context=ctx)
+    link.connect()
+    link.start_sequence("s")
+    empty = np.zeros((0, 4, 4, 3), np.uint8)
+    pieces = []
+
+    def idle() -> bool:
+        pieces.append(time.monotonic())
+        return len(pieces) < 3
+
+    link.send_frame(1, np.zeros((0, 4)), empty)
+    link.applied(link.weights_due(1).version)  # the ack of seq_start
+    link.send_frame(2, np.zeros((0, 4)), empty)
+    began = time.monotonic()
+    assert link.weights_due(2, idle=idle) is None  # frame 1's ack: v1, in use already
+    assert len(pieces) == 3  # every piece, then a plain wait for the late ack
+    assert time.monotonic() - began >= 0.25 and pieces[-1] - began < 0.2
+    assert link.end_sequence(2).batches == 1
+    link.close()
+    fake.join(5)
+    ctx.term()
+
+
 @pytest.mark.parametrize(("mode", "linger", "blocking"),
                          [("deterministic", 2000, True), ("async", 500, False)])
 def test_link_settings_follow_the_mode_and_the_version_is_told(tmp_path, mode, linger, blocking):

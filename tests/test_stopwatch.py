@@ -37,6 +37,21 @@ def test_waits_are_left_out_of_a_frames_own_time():
     assert 2 <= watch.frame_ms[0] < 40
 
 
+def test_work_done_inside_a_wait_is_left_out_once():
+    """The loop's work in the learner's wait (idle_work inside learner_wait): each stage adds
+    up its own time, and the frame's own time loses the wait once, not twice."""
+    watch = Stopwatch(waits=("learner_wait", "idle_work"))
+    with watch("describe"):
+        time.sleep(0.03)
+    with watch("learner_wait"):
+        with watch("idle_work"):
+            time.sleep(0.02)
+        time.sleep(0.02)
+    watch.lap()
+    assert watch.seconds["idle_work"] >= 0.02 and watch.seconds["learner_wait"] >= 0.04
+    assert 30 <= watch.frame_ms[0] < 60  # the describing only
+
+
 def test_a_stage_that_raises_is_still_timed():
     watch = Stopwatch()
     try:

@@ -186,3 +186,15 @@ def test_an_abandoned_swap_drops_what_the_idle_worker_had_not_done():
     staged.abandon()
     worker.work_for(60.0)
     assert describer.calls == [] and describer.active_k == 0
+
+
+def test_keeping_pace_spreads_what_is_left_over_the_frames_until_it_is_due():
+    from tracker_proc.swap import IdleWorker
+
+    clock = StepClock(cost=0.01)
+    worker = IdleWorker(slice_items=2, clock=clock)
+    job = worker.submit(clock.describe, np.arange(9.0))  # 5 slices of 2 (the last of 1)
+    assert worker.keep_pace(frames=3) == 2 and job.begun == 4  # 5 slices over 3 frames
+    assert worker.keep_pace(frames=2) == 2 and job.begun == 8
+    assert worker.keep_pace(frames=1) == 1 and job.done() and not worker.pending
+    np.testing.assert_array_equal(job.result(), np.arange(0.0, 18.0, 2))

@@ -142,11 +142,14 @@ class DeterministicPolicy:
         a learner answers the link's idle connection, which only async uses."""
         return _Wait(timeout, required=True)
 
-    def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
-        """Block until frame ``frame - lag`` (or the sequence start) is acknowledged; return the
-        weights of the version named there, or None when the tracker already uses it."""
+    def weights_due(self, link: LearnerLink, frame: int,
+                    idle: Callable[[], bool] | None = None) -> P.Weights | None:
+        """Block until frame ``frame - lag`` (or the sequence start) is acknowledged, doing
+        ``idle``'s work meanwhile; return the weights of the version named there, or None when
+        the tracker already uses it."""
         target = max(frame - link.lag, 0)  # 0: the seq_start acknowledgement
-        link._wait(lambda: target in link._acks, f"acknowledgement of frame {target}")
+        link._wait(lambda: target in link._acks, f"acknowledgement of frame {target}",
+                   idle=idle)
         link._drain()
         version = link._acks[target]
         for f in [f for f in link._acks if f < target]:
@@ -200,10 +203,11 @@ class AsyncPolicy:
         silence = min(timeout, ASYNC_END_SILENCE)
         return _Wait(silence if connected else 0.0, required=False, renew=True)
 
-    def weights_due(self, link: LearnerLink, frame: int) -> P.Weights | None:
-        """The newest weights received since the last call, or None. Acknowledgements are not
-        waited for here: all but the newest are let go, or an endless stream (a camera) would
-        keep one per frame."""
+    def weights_due(self, link: LearnerLink, frame: int,
+                    idle: Callable[[], bool] | None = None) -> P.Weights | None:
+        """The newest weights received since the last call, or None (nothing is waited for, so
+        ``idle`` is not called). Acknowledgements are not waited for here: all but the newest
+        are let go, or an endless stream (a camera) would keep one per frame."""
         link._drain()  # _receive keeps only the newest weights (newest_weights_only)
         for f in [f for f in link._acks if f < link._last_ack]:
             del link._acks[f]
@@ -454,10 +458,12 @@ class LearnerLink:
                 raise LearnerError(f"the learner refused {msg.about or 'a message'}: "
                                    f"{msg.message}")
 
-    def _wait(self, ready: Callable[[], bool], what: str, within: _Wait | None = None) -> bool:
+    def _wait(self, ready: Callable[[], bool], what: str, within: _Wait | None = None,
+              idle: Callable[[], bool] | None = None) -> bool:
         """Take in messages until ``ready()``, for at most ``within.limit`` seconds (default:
         the link's timeout, required); then raise :class:`LearnerError` naming ``what`` or, if
-        the answer was not required, return False."""
+        the answer was not required, return False. ``idle``: a piece of the caller's work
+        between looks at the socket, while it returns True (work left)."""
         limit, required, renew = within or _Wait(self.timeout, required=True)
         deadline = time.monotonic() + limit
         while not ready():
@@ -466,7 +472,10 @@ class LearnerLink:
                 if required:
                     raise LearnerError(f"no {what} from the learner within {limit:.0f}s")
                 return False
-            if self._receive(int(min(left, 1.0) * 1000) + 1) and renew:
+            busy = idle is not None and idle()
+            if busy:
+                left = 0.0  # a look, not a wait: more work to do
+            if self._receive(int(min(left, 1.0) * 1000) + (0 if busy else 1)) and renew:
                 deadline = time.monotonic() + limit
         return True
 
@@ -644,12 +653,15 @@ class LearnerLink:
                        labels=tuple(labels[1]) if labels else None, descriptors=desc,
                        descriptors_version=version)
 
-    def weights_due(self, frame: int) -> P.Weights | None:
+    def weights_due(self, frame: int, idle: Callable[[], bool] | None = None,
+                    ) -> P.Weights | None:
         """The weights to use from frame ``frame`` on, or None to keep the current ones.
 
         Deterministic: blocks until frame ``frame - lag`` (or the sequence start) is
-        acknowledged and returns the version named there. Async: the newest weights received.
-        A lost learner is reconnected to here, by the policy's rule (module docstring).
+        acknowledged and returns the version named there; while it waits, ``idle`` is called
+        again and again, each call a short piece of the caller's work, until it returns False
+        (nothing left). Async: the newest weights received. A lost learner is reconnected to
+        here, by the policy's rule (module docstring).
         """
         if self._offline and not self.policy.reconnect_blocking:
             self._try_reconnect(frame)
@@ -660,7 +672,7 @@ class LearnerLink:
                                                  and self._try_reconnect(frame)):
                 return None
             try:
-                return self.policy.weights_due(self, frame)
+                return self.policy.weights_due(self, frame, idle)
             except LearnerLost:
                 pass
         return None

@@ -148,9 +148,13 @@ class SequenceRun:
     raw_scores : the detector's scores are not probabilities (the hybrid tracker calibrates
         them); None: the tracker tells from the scores it sees
     paced : frames come at a camera's pace and the caller hands the run its waits for the next
-        frame (:meth:`idle`): a staged swap is re-described in them, on the caller's thread,
-        rather than on a worker thread that competes with the frames for the cores, and the
-        heap is trimmed after a swap there too
+        frame (:meth:`idle`)
+
+    Where the loop waits (for a paced source's next frame, for a deterministic learner's
+    acknowledgement) a staged swap is re-described in those waits, on the loop's own thread,
+    rather than on a worker thread that competes with the frames for the cores, and the heap is
+    trimmed after a swap there too; elsewhere (async, frames as fast as they come) a worker
+    thread does it.
     """
 
     def __init__(self, name: str, describer: HotSwapDescriber, *,
@@ -167,7 +171,7 @@ class SequenceRun:
                                      invalid_boxes=skipped.get("invalid_boxes", 0),
                                      rows_beyond_end=skipped.get("rows_beyond_end", 0))
         # A frame's own time leaves out what it waited for: the learner's ack (deterministic)
-        # and, with --realtime, the camera's next frame (the work done in that wait included).
+        # and, with --realtime, the camera's next frame (the work done in those waits included).
         self.watch = Stopwatch(waits=("learner_wait", "camera_wait", "idle_work"))
         self._base_version: int | None = None  # the weights of the reset: steps count from them
         # The identities of a frame's patches are known once it is associated, after it was
@@ -175,8 +179,9 @@ class SequenceRun:
         self._labels: tuple[int, list[int]] | None = None
         self._incoming: Weights | None = None  # weights taken, to stage once nothing is
         self._staged: StagedSwap | None = None
-        self._paced = paced
-        self._trim_due = False  # paced: the heap is trimmed in the next wait for the camera
+        # The loop has waits to work in (the class docstring).
+        self._waits = paced or (link is not None and link.mode == "deterministic")
+        self._trim_due = False  # the heap is trimmed in the loop's next wait
         self._worker: ThreadPoolExecutor | IdleWorker | None = None  # re-describes staged swaps
         if describer.reset():
             self.report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
@@ -226,7 +231,7 @@ class SequenceRun:
                 sent = link.send_frame(frame, boxes, patches, self._labels)
         if link:
             with watch("learner_wait"):  # deterministic: the ack of frame - lag
-                weights = link.weights_due(frame)
+                weights = link.weights_due(frame, idle=self._work_in_wait)
             if weights is not None:
                 if self._base_version is None:
                     self._base_version = weights.version
@@ -253,6 +258,13 @@ class SequenceRun:
                     sink.on_frame(view)
         if self._staged is not None:
             self._staged.handover()  # what this frame added to the tracker's memory
+            worker = self._worker
+            if (self.link.mode == "deterministic" and isinstance(worker, IdleWorker)
+                    and worker.pending):
+                # What the learner's waits left undone, spread over the frames until it is
+                # due (so the swap's own frame is not left all of it).
+                with watch("keep_pace"):
+                    worker.keep_pace(self._staged.frame + self.tracker.swap_spread - frame)
         watch.lap(marked=swapped)
         return Frame(tracks, kept, swapped)
 
@@ -272,7 +284,7 @@ class SequenceRun:
             weights, self._incoming, worked = self._incoming, None, True
             if spread:
                 if self._worker is None:
-                    self._worker = (IdleWorker() if self._paced else
+                    self._worker = (IdleWorker() if self._waits else
                                     ThreadPoolExecutor(1, thread_name_prefix="redescribe"))
                 with self.watch("stage"):  # loaded into the spare model, handed to the worker
                     self._staged = StagedSwap(self.describer, self.tracker, weights, frame,
@@ -294,7 +306,7 @@ class SequenceRun:
         """The caller has ``seconds`` to wait before the next frame arrives (``paced``): the
         heap is trimmed after a swap, and a staged swap re-described, in them; returns the
         seconds still to wait."""
-        if not (self._trim_due or isinstance(self._worker, IdleWorker)):
+        if not self._work_left():
             return seconds
         with self.watch("idle_work"):
             deadline = time.perf_counter() + seconds
@@ -303,6 +315,22 @@ class SequenceRun:
                 self._trim_due = False
             left = max(0.0, deadline - time.perf_counter())
             return self._worker.work_for(left) if isinstance(self._worker, IdleWorker) else left
+
+    def _work_in_wait(self) -> bool:
+        """One piece of the work kept for the loop's waits, done while the learner's answer is
+        awaited: the heap trimmed, or a slice of a staged swap. Returns whether more is left."""
+        if not self._work_left():
+            return False
+        with self.watch("idle_work"):
+            if self._trim_due:
+                release_free_memory()
+                self._trim_due = False
+            else:
+                self._worker.work_once()
+        return self._work_left()
+
+    def _work_left(self) -> bool:
+        return self._trim_due or (isinstance(self._worker, IdleWorker) and self._worker.pending)
 
     def _in_use(self, frame: int, weights, changed: bool, staged: int | None = None) -> None:
         """The weights are in use from ``frame`` on: the link told, the swap recorded."""
@@ -314,8 +342,8 @@ class SequenceRun:
         if staged is not None:
             entry["staged"] = staged
         self.report.swaps.append(entry)
-        if self._paced:
-            self._trim_due = True  # off the frame's path: in the wait for the camera
+        if self._waits:
+            self._trim_due = True  # off the frame's path: in the loop's next wait
         else:
             with self.watch("trim"):  # a swap's temporaries would fragment the heap
                 release_free_memory()

@@ -15,8 +15,9 @@ class Stopwatch:
 
     ``with watch("describe"): ...`` times one stage (``last`` then holds its seconds);
     :meth:`lap` closes a frame, ``marked`` setting it apart (a frame with a weight swap). A
-    frame's time leaves out the stages named in ``waits`` (waiting for another process), so
-    that it is the work the frame itself cost.
+    frame's time leaves out the stages named in ``waits`` (waiting for another process, or
+    work done in such a wait), so that it is the work the frame itself cost. Stages may nest:
+    each adds up its own time, and a wait inside a wait is left out once.
     """
 
     def __init__(self, waits: tuple[str, ...] = ()) -> None:
@@ -24,20 +25,24 @@ class Stopwatch:
         self.waits = waits
         self.last = 0.0
         self._waited = 0.0
+        self._in_wait = False
         self.frame_ms: list[float] = []
         self.marked: list[int] = []  # indices into frame_ms
         self._frame_start = time.perf_counter()
 
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
+        outer_wait = stage in self.waits and not self._in_wait
+        self._in_wait = self._in_wait or outer_wait
         t0 = time.perf_counter()
         try:
             yield
         finally:
             self.last = time.perf_counter() - t0
             self.seconds[stage] += self.last
-            if stage in self.waits:
+            if outer_wait:
                 self._waited += self.last
+                self._in_wait = False
 
     def lap(self, marked: bool = False) -> None:
         """End the current frame here and start the next."""

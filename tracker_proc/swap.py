@@ -4,11 +4,11 @@ with is re-described under them on a worker thread; they are put in use at a fra
 all at once, once that is done.
 
 Re-describing a tracker's memory (the hybrid tracker keeps 8 patches a track) costs more than
-describing a frame's detections; done at once it stalled the frame of every swap. The worker
-does it while the frame loop waits for the learner (deterministic mode) or has time to spare
-(a camera's pace), and the loop only ever hands it work, never waits on it, until the swap is
-due. What the tracker keeps is handed over in fixed batches (what it kept when the weights
-came, then each frame's new patches), so the descriptors do not depend on the worker's timing:
+describing a frame's detections; done at once it stalled the frame of every swap. A worker does
+it while the frame loop waits or has time to spare, and the loop only ever hands it work, never
+waits on it, until the swap is due. What the tracker keeps is handed over in fixed batches
+(what it kept when the weights came, then each frame's new patches), so the descriptors do not
+depend on the worker's timing:
 
 - deterministic mode: a swap staged at frame *f* is put in use at frame *f* + ``spread``, the
   loop waiting there for whatever the worker has left, so the results stay a pure function of
@@ -18,15 +18,17 @@ came, then each frame's new patches), so the descriptors do not depend on the wo
   frame's describing at most). Waiting for the worker to be done with everything would never
   end while frames come faster than it describes: each frame hands it more.
 
-The worker is a thread (:class:`~concurrent.futures.ThreadPoolExecutor`), or, for a source
-paced like a camera (``--realtime``), an :class:`IdleWorker`: the frame loop itself, describing
-in the time it would otherwise sleep until the next frame arrives. A thread competes with the
-frames for the cores (on two cores the learner holds one), and a frame that then takes longer
-than the camera's period makes the camera's next frame be skipped.
+Where the loop waits, the worker is an :class:`IdleWorker`: the frame loop itself, describing
+while it waits for a deterministic learner's acknowledgement, or for a paced source's
+(``--realtime``) next frame. Async frames that come as fast as they can have no wait to work
+in: there the worker is a thread (:class:`~concurrent.futures.ThreadPoolExecutor`). A thread
+competes with the frames for the cores (on two cores the learner holds one): frames take
+longer, and a frame longer than a camera's period makes the camera's next frame be skipped.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -107,16 +109,22 @@ class IdleWorker:
     competes with a frame for the cores. Used in place of a one-thread executor by
     :class:`StagedSwap`.
 
-    A slice's size comes from the last slice's time per item, so a wait is overrun by about one
-    item's time at most. A job whose result is asked for is finished at once (the loop waits
-    for it then, as it would for a thread).
+    A wait of known length (the camera's next frame) is filled by :meth:`work_for`, a slice's
+    size taken from the last slice's time per item, so the wait is overrun by about one item's
+    time at most; a wait of unknown length (the learner's acknowledgement) by :meth:`work_once`
+    called between looks, ``slice_items`` at a time, a size that does not depend on timing, so
+    that deterministic runs batch their describing alike. A job whose result is asked for is
+    finished at once (the loop waits for it then, as it would for a thread).
 
     Parameters
     ----------
+    slice_items : items a :meth:`work_once` describes
     clock : seconds, for tests (default: :func:`time.perf_counter`)
     """
 
-    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(self, slice_items: int = 8,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.slice_items = slice_items
         self._clock = clock
         self._queue: deque[SlicedJob] = deque()
         self.item_seconds: float | None = None  # the last slice's time per item
@@ -141,6 +149,27 @@ class IdleWorker:
                 n = int(left // per_item)
             self._slice(self._queue[0], n)
         return max(0.0, deadline - self._clock())
+
+    @property
+    def pending(self) -> bool:
+        """Whether anything submitted is not done."""
+        return bool(self._queue)
+
+    def work_once(self) -> bool:
+        """Describe the next ``slice_items`` items of the queue; returns whether any are left."""
+        if self._queue:
+            self._slice(self._queue[0], self.slice_items)
+        return bool(self._queue)
+
+    def keep_pace(self, frames: int) -> int:
+        """Describe a ``frames``-th of what is queued (in whole ``work_once`` slices), so that
+        what the waits did not do is spread over the frames left before it is needed, not left
+        to the last one; returns the slices described."""
+        left = sum(len(job.items) - job.begun for job in self._queue)
+        slices = math.ceil(math.ceil(left / self.slice_items) / max(frames, 1))
+        for _ in range(slices):
+            self.work_once()
+        return slices
 
     def _slice(self, job: SlicedJob, n: int) -> None:
         began = self._clock()
@@ -172,19 +201,19 @@ class SlicedJob:
                  items: np.ndarray) -> None:
         self.worker, self.fn, self.items = worker, fn, items
         self._parts: list[np.ndarray] = []
-        self._next = 0
+        self.begun = 0  # items described so far
         self._cancelled = False
 
     def run(self, n: int) -> int:
         """Describe the next ``n`` items (fewer at the end); returns how many were."""
-        part = self.items[self._next:self._next + max(1, n)]
+        part = self.items[self.begun:self.begun + max(1, n)]
         if len(part) and not self._cancelled:
             self._parts.append(self.fn(part))
-            self._next += len(part)
+            self.begun += len(part)
         return len(part)
 
     def done(self) -> bool:
-        return self._cancelled or self._next >= len(self.items)
+        return self._cancelled or self.begun >= len(self.items)
 
     def result(self) -> np.ndarray:
         if self._cancelled:
