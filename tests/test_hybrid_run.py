@@ -149,9 +149,9 @@ def test_a_slow_camera_asks_the_learner_for_shorter_buffers(occluded, tmp_path):
 
 
 def test_a_paced_run_redescribes_in_the_wait_for_the_camera(occluded, tmp_path):
-    """``--realtime`` with learning: a staged swap is re-described, and the heap trimmed after
-    it, while the loop waits for the camera's next frame (``idle_work``), not on a worker
-    thread beside the frames and not on the frame's path (no ``trim`` stage)."""
+    """``--realtime`` with learning: a staged swap is re-described while the loop waits for the
+    camera's next frame (``idle_work``), not on a worker thread beside the frames nor on the
+    frame's path (``redescribe``)."""
     seq, _ = occluded
     slow = tmp_path / NAME
     shutil.copytree(seq, slow)
@@ -164,4 +164,4 @@ def test_a_paced_run_redescribes_in_the_wait_for_the_camera(occluded, tmp_path):
     assert [s for s in report["swaps"] if s["version"] > 0]  # learned weights in use
     stages = report["stage_ms"]
     assert stages["idle_work"] > 0 and stages["stage"] > 0
-    assert "trim" not in stages and "redescribe" not in stages
+    assert "redescribe" not in stages

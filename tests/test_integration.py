@@ -88,8 +88,13 @@ def test_learner_publishes_and_tracker_swaps_between_frames(recorded_run):
     assert min(frames) >= 19 + 8
     # Where the time went (machine-dependent, so only its shape is checked).
     assert len(report["swap_ms"]) == len(swaps) and len(report["swap_delay_ms"]) >= len(swaps)
-    assert set(report["stage_ms"]) == {"decode", "crop", "wire", "learner_wait", "swap",
-                                       "redescribe", "trim", "describe", "associate", "sinks"}
+    stages = set(report["stage_ms"])
+    core = {"decode", "crop", "wire", "learner_wait", "swap", "redescribe", "describe",
+            "associate", "sinks"}
+    # The heap is trimmed after each swap in the next wait for the learner (idle_work), or on
+    # the next frame when the learner was ahead and nothing was waited for (trim).
+    trims = {"idle_work", "trim"}
+    assert core <= stages <= core | trims and stages & trims
     assert {"p50", "p99", "marked_p50", "unmarked_p50"} <= set(report["frame_ms"])
     patches = report["detections"] - report["empty_boxes"]
     assert patches > 0 and report["wire_bytes"] > patches * 227 * 227 * 3

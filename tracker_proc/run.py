@@ -181,7 +181,8 @@ class SequenceRun:
         self._staged: StagedSwap | None = None
         # The loop has waits to work in (the class docstring).
         self._waits = paced or (link is not None and link.mode == "deterministic")
-        self._trim_due = False  # the heap is trimmed in the loop's next wait
+        # The frame of a swap whose heap trim waits for the loop's next wait (None: none).
+        self._trim_due: int | None = None
         self._worker: ThreadPoolExecutor | IdleWorker | None = None  # re-describes staged swaps
         if describer.reset():
             self.report.swaps.append({"frame": 1, "version": 0, "digest": describer.digest})
@@ -237,6 +238,9 @@ class SequenceRun:
                     self._base_version = weights.version
                 link.hold(weights.version)
                 self._incoming = weights  # the newest taken; an older one not staged is moot
+            if self._trim_due is not None and self._trim_due < frame:
+                with watch("trim"):  # no wait came since the swap (the learner was ahead)
+                    self._trim()
             swapped = self._swaps(frame)
         with watch("describe"):
             descriptors = self.describer.describe(patches)
@@ -310,9 +314,8 @@ class SequenceRun:
             return seconds
         with self.watch("idle_work"):
             deadline = time.perf_counter() + seconds
-            if self._trim_due:
-                release_free_memory()
-                self._trim_due = False
+            if self._trim_due is not None:
+                self._trim()
             left = max(0.0, deadline - time.perf_counter())
             return self._worker.work_for(left) if isinstance(self._worker, IdleWorker) else left
 
@@ -322,15 +325,20 @@ class SequenceRun:
         if not self._work_left():
             return False
         with self.watch("idle_work"):
-            if self._trim_due:
-                release_free_memory()
-                self._trim_due = False
+            if self._trim_due is not None:
+                self._trim()
             else:
                 self._worker.work_once()
         return self._work_left()
 
     def _work_left(self) -> bool:
-        return self._trim_due or (isinstance(self._worker, IdleWorker) and self._worker.pending)
+        return self._trim_due is not None or (isinstance(self._worker, IdleWorker)
+                                              and self._worker.pending)
+
+    def _trim(self) -> None:
+        """Hand the heap back after a swap (:func:`~shared.runtime.release_free_memory`)."""
+        release_free_memory()
+        self._trim_due = None
 
     def _in_use(self, frame: int, weights, changed: bool, staged: int | None = None) -> None:
         """The weights are in use from ``frame`` on: the link told, the swap recorded."""
@@ -343,10 +351,10 @@ class SequenceRun:
             entry["staged"] = staged
         self.report.swaps.append(entry)
         if self._waits:
-            self._trim_due = True  # off the frame's path: in the loop's next wait
+            self._trim_due = frame  # off the frame's path: in the loop's next wait
         else:
             with self.watch("trim"):  # a swap's temporaries would fragment the heap
-                release_free_memory()
+                self._trim()
 
     def _let_go(self) -> None:
         """The sequence is over: a swap still staged is never put in use, and the worker goes
