@@ -1,7 +1,7 @@
 """Weight swaps off the frame's path: the new weights are *staged* in the describer's spare
 model while the old ones stay in use, and everything the tracker keeps to compare detections
-with is re-described under them on a worker thread; they are put in use at a frame boundary,
-all at once, once that is done.
+with is re-described under them by a worker; they are put in use at a frame boundary, all at
+once, once that is done.
 
 Re-describing a tracker's memory (the hybrid tracker keeps 8 patches a track) costs more than
 describing a frame's detections; done at once it stalled the frame of every swap. A worker does
@@ -104,10 +104,10 @@ class StagedSwap:
 
 
 class IdleWorker:
-    """Runs what is submitted on the frame loop's own thread, only when the loop would
-    otherwise wait (:meth:`work_for`), in slices that fit the time left: work that never
-    competes with a frame for the cores. Used in place of a one-thread executor by
-    :class:`StagedSwap`.
+    """Runs what is submitted on the frame loop's own thread, in slices, when the loop would
+    otherwise wait: work that never competes with a frame for the cores. Used in place of a
+    one-thread executor by :class:`StagedSwap`; what must be done by a given frame and the
+    waits have not done is spread over the frames left (:meth:`keep_pace`).
 
     A wait of known length (the camera's next frame) is filled by :meth:`work_for`, a slice's
     size taken from the last slice's time per item, so the wait is overrun by about one item's
