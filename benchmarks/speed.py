@@ -306,7 +306,7 @@ def _row(mode: str, reps: list[dict]) -> str:
 
 
 STAGES = ("decode", "crop", "describe", "associate", "wire", "learner_wait", "camera_wait",
-          "idle_work", "stage", "swap", "redescribe")
+          "idle_work", "keep_pace", "stage", "swap", "redescribe")
 
 
 def table(runs: dict[str, list[dict]]) -> str:
