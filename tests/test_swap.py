@@ -154,7 +154,8 @@ def test_a_result_asked_for_first_finishes_the_jobs_queued_before_it():
     assert first.done() and clock.now == pytest.approx(0.06)
 
 
-def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
+def _staged_on_an_idle_worker():
+    """Weights 5 staged at frame 4 on an idle worker, three frames' patches kept."""
     from tracker_proc.swap import IdleWorker
 
     tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
@@ -163,7 +164,11 @@ def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
     describer = FakeDescriber()
     describer.release.set()
     worker = IdleWorker()
-    staged = StagedSwap(describer, tr, weights(5), 4, worker)
+    return tr, describer, worker, StagedSwap(describer, tr, weights(5), 4, worker)
+
+
+def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
+    tr, describer, worker, staged = _staged_on_an_idle_worker()
     frame(tr, 4)
     staged.handover()
     assert not staged.ready() and describer.calls == []  # the loop was never idle
@@ -174,15 +179,7 @@ def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
 
 
 def test_an_abandoned_swap_drops_what_the_idle_worker_had_not_done():
-    from tracker_proc.swap import IdleWorker
-
-    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
-    for f in range(1, 4):
-        frame(tr, f)
-    describer = FakeDescriber()
-    describer.release.set()
-    worker = IdleWorker()
-    staged = StagedSwap(describer, tr, weights(5), 4, worker)
+    _, describer, worker, staged = _staged_on_an_idle_worker()
     staged.abandon()
     worker.work_for(60.0)
     assert describer.calls == [] and describer.active_k == 0
