@@ -206,8 +206,10 @@ class SlicedJob:
 
     def run(self, n: int) -> int:
         """Describe the next ``n`` items (fewer at the end); returns how many were."""
+        if self._cancelled:
+            return 0  # nothing described: no time per item to learn from
         part = self.items[self.begun:self.begun + max(1, n)]
-        if len(part) and not self._cancelled:
+        if len(part):
             self._parts.append(self.fn(part))
             self.begun += len(part)
         return len(part)
