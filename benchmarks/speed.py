@@ -57,8 +57,8 @@ MODES = ("sequential", "no-learning", "deterministic", "deterministic-shared", "
 DEFAULT_MODES = {"hybrid": ("no-learning", "async", "async-realtime", "deterministic"),
                  "paper": ("sequential", "no-learning", "deterministic", "async",
                            "async-stopped")}
-_LEARNER_LINE = re.compile(r"(\d+) batches, .*describe ([\d.]+) ms/frame, train (\d+) ms/step "
-                           r"\(([\d.]+) s busy\)")
+_LEARNER_LINE = re.compile(r"(\d+) batches, .*describe ([\d.]+) ms/frame, train (\d+) ms/step, "
+                           r"([\d.]+) patches/step \(([\d.]+) s busy\)")
 
 
 def env() -> dict:
@@ -191,7 +191,8 @@ def _summary(out: Path, name: str, log: str = "") -> dict:
     m = _LEARNER_LINE.search(log)
     if m:
         rep["learner_timing"] = {"steps": int(m[1]), "describe_ms": float(m[2]),
-                                 "step_ms": float(m[3]), "busy_s": float(m[4])}
+                                 "step_ms": float(m[3]), "step_patches": float(m[4]),
+                                 "busy_s": float(m[5])}
     return rep
 
 
@@ -428,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
             wall = det[-1]["seconds"]
             print(f"deterministic: the learner was busy {t['busy_s']:.0f} s of the tracker's "
                   f"{wall:.0f} s ({100 * t['busy_s'] / wall:.0f}%): describe "
-                  f"{t['describe_ms']:.1f} ms/frame, train {t['step_ms']:.0f} ms/step; "
+                  f"{t['describe_ms']:.1f} ms/frame, train {t['step_ms']:.0f} ms/step of "
+                  f"{t['step_patches']:.0f} distinct patches; "
                   f"its own ceiling is {det[-1]['frames'] / t['busy_s']:.1f} frames/s")
         if runs.get("sequential"):
             ratio = _median([r["fps"] for r in det]) / _median([r["fps"] for r in

@@ -12,7 +12,12 @@ import torch
 
 from learner_proc.buffers import Buffer, update_buffers, update_track_buffers
 from learner_proc.loss import cosine_triplet_loss
-from learner_proc.triplets import Triplet, mine_labelled_triplets, mine_triplets
+from learner_proc.triplets import (
+    Triplet,
+    batch_patches,
+    mine_labelled_triplets,
+    mine_triplets,
+)
 from shared.archs import arch_spec
 from shared.config import LearnerConfig
 from shared.models import (
@@ -54,6 +59,7 @@ class StreamState:
     describe_s: float = 0.0
     train_s: float = 0.0
     steps: int = 0  # optimisation steps this stream's frames completed
+    step_patches: int = 0  # distinct patches those steps described (3 a triplet at most)
 
 
 @dataclass(frozen=True)
@@ -105,6 +111,7 @@ class OnlineLearner:
         self.streams: dict[str, StreamState] = {}
         self.version = 0
         self.batches = 0
+        self.step_patches = 0  # distinct patches the last step described
         self.skipped = 0
         self.last_skip = ""
         self.losses: list[float] = []
@@ -196,6 +203,7 @@ class OnlineLearner:
             t0 = time.perf_counter()
             value = self.train_step(batch)
             st.train_s += time.perf_counter() - t0
+            st.step_patches += self.step_patches
             if value is None:
                 skipped += 1
                 continue
@@ -244,12 +252,12 @@ class OnlineLearner:
 
     def _step(self, batch: list[Triplet]) -> float | None:
         self.model.train()
-        b = len(batch)
-        patches = np.stack([t.anchor for t in batch] + [t.positive for t in batch]
-                           + [t.negative for t in batch])
+        patches, index = batch_patches(batch)  # each distinct patch described once
+        self.step_patches = len(patches)
         with autocast(self.device, self.precision):
             emb = embed(self.model, to_input(patches, self.device))
-        loss = cosine_triplet_loss(emb[:b], emb[b:2 * b], emb[2 * b:], self.config.margin)
+        rows = torch.from_numpy(index).to(emb.device)
+        loss = cosine_triplet_loss(emb[rows[0]], emb[rows[1]], emb[rows[2]], self.config.margin)
         self.optimizer.zero_grad(set_to_none=True)
         # Checked before Adam sees anything, so a bad batch leaves its moments untouched.
         if not bool(torch.isfinite(loss.detach())):

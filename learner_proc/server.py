@@ -520,7 +520,8 @@ class LearnerServer:
                  f"{labelled}, "
                  f"{len(losses)} batches, {st.gaps} gaps, version {self.learner.version}; "
                  f"describe {1000 * st.describe_s / max(st.frames, 1):.1f} ms/frame, "
-                 f"train {1000 * st.train_s / max(st.steps, 1):.0f} ms/step "
+                 f"train {1000 * st.train_s / max(st.steps, 1):.0f} ms/step, "
+                 f"{st.step_patches / max(st.steps, 1):.1f} patches/step "
                  f"({st.describe_s + st.train_s:.1f} s busy)")
         s.seq = None
         self.learner.start_sequence(s.hello.stream)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,3 +80,31 @@ def mine_labelled_triplets(full: list[tuple[deque, int]], descriptors: np.ndarra
 def _nearest(dist: np.ndarray, pos: int, others: list[int]) -> int:
     """The detection of ``others`` nearest to ``pos`` (the lowest index on a tie)."""
     return others[int(np.argmin(dist[pos, others]))]
+
+
+def batch_patches(batch: Sequence[Triplet]) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct patches of ``batch``, each once, and where each triplet's three are among
+    them: ``index[0]`` the anchors' rows, ``index[1]`` the positives', ``index[2]`` the
+    negatives'.
+
+    A negative is the positive frame's detection nearest the positive, so when several buffers
+    are full in one frame it is often another triplet's positive: a step that describes each
+    patch once computes the same loss and gradients (the CNN's conv stack treats every patch on
+    its own) for less work.
+    """
+    rows: list[np.ndarray] = []
+    seen: dict[bytes, list[int]] = {}
+    index = np.empty((3, len(batch)), dtype=np.intp)
+    for i, t in enumerate(batch):
+        for role, patch in enumerate((t.anchor, t.positive, t.negative)):
+            patch = np.ascontiguousarray(patch)
+            key = hashlib.blake2b(patch, digest_size=16).digest()
+            same = seen.setdefault(key, [])
+            # Equal digests are compared pixel by pixel: a collision must not merge two patches.
+            row = next((r for r in same if np.array_equal(rows[r], patch)), None)
+            if row is None:
+                row = len(rows)
+                rows.append(patch)
+                same.append(row)
+            index[role, i] = row
+    return (np.stack(rows) if rows else np.zeros((0, 0, 0, 3), dtype=np.uint8)), index

@@ -4,7 +4,7 @@ import torch
 
 from learner_proc.buffers import Buffer, mutual_nearest_neighbours, update_buffers
 from learner_proc.loss import cosine_triplet_loss
-from learner_proc.triplets import mine_triplets
+from learner_proc.triplets import Triplet, batch_patches, mine_triplets
 from shared.distance import cosine_distance_np, paired_cosine_distance_torch
 
 
@@ -115,6 +115,18 @@ def test_triplet_formed_every_frame_while_full():
         bufs, newest = update_buffers(bufs, d, patches_for(f, 2), f, maxlen=19)
         count += len(mine_triplets(bufs, newest, d, patches_for(f, 2)))
     assert count == 2 * (29 - 19 + 1)
+
+
+def test_a_batch_describes_each_distinct_patch_once():
+    pats = patches_for(19, 3)
+    copy = pats[1].copy()  # equal pixels elsewhere in memory are the same patch
+    batch = [Triplet(pats[0], pats[1], pats[2]), Triplet(pats[2], pats[0], copy)]
+    unique, index = batch_patches(batch)
+    assert len(unique) == 3
+    for role, name in enumerate(("anchor", "positive", "negative")):
+        for i, t in enumerate(batch):
+            assert np.array_equal(unique[index[role, i]], getattr(t, name))
+    assert index.tolist() == [[0, 2], [1, 0], [2, 1]]  # first seen, first row
 
 
 def test_cosine_triplet_loss():

@@ -122,6 +122,39 @@ def test_labels_add_no_triplet_a_selective_buffer_already_made(pretrained):
     assert learner.streams["s"].labelled == 0 and len(learner.streams["s"].tracks) == 3
 
 
+def test_a_step_on_distinct_patches_equals_the_step_on_all_of_them(pretrained):
+    """Negatives that are other triplets' positives are described once: the loss and the
+    weights after the step are those of the step that describes all 3 x 20 patches."""
+    import torch
+
+    from learner_proc.loss import cosine_triplet_loss
+    from learner_proc.triplets import Triplet
+    from shared.models import build_model, embed, to_input
+
+    p = np.random.default_rng(3).integers(0, 256, (21, 227, 227, 3), dtype=np.uint8)
+    # Each triplet's negative is the next one's positive, as in a frame with many full buffers.
+    batch = [Triplet(p[20 - i], p[i], p[(i + 1) % 20]) for i in range(20)]
+    learner = OnlineLearner("alexnet3", pretrained)
+    loss = learner.train_step(batch)
+    assert learner.step_patches == 21  # not 60
+
+    torch.manual_seed(0)
+    model = build_model("alexnet3", pretrained)
+    optimizer = torch.optim.Adam(model.parameters(), lr=LearnerConfig().lr)
+    x = to_input(np.stack([t.anchor for t in batch] + [t.positive for t in batch]
+                          + [t.negative for t in batch]))
+    emb = embed(model.train(), x)
+    ref = cosine_triplet_loss(emb[:20], emb[20:40], emb[40:], LearnerConfig().margin)
+    ref.backward()
+    optimizer.step()
+    assert loss == pytest.approx(float(ref.detach()), rel=1e-5)
+    # Adam moves a weight by about lr at most: a twentieth of that is rounding (the two
+    # describe batches of different sizes), a wrong gradient would move it by a whole step.
+    mine, lr = learner.state(), LearnerConfig().lr
+    for k, v in model.state_dict().items():
+        np.testing.assert_allclose(mine[k], v.detach().numpy(), rtol=1e-4, atol=lr / 20)
+
+
 def test_reset_restores_pretrained_and_bumps_version(pretrained):
     learner = OnlineLearner("alexnet3", pretrained, LearnerConfig(buffer_length=2, batch_size=2))
     for f, p in enumerate(frames(3, 2), start=1):
