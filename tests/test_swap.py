@@ -195,3 +195,36 @@ def test_keeping_pace_spreads_what_is_left_over_the_frames_until_it_is_due():
     assert worker.keep_pace(frames=2) == 2 and job.begun == 8
     assert worker.keep_pace(frames=1) == 1 and job.done() and not worker.pending
     np.testing.assert_array_equal(job.result(), np.arange(0.0, 18.0, 2))
+
+
+def test_staged_weights_are_loaded_by_the_worker_not_by_the_frame(monkeypatch):
+    """Loading a state into the spare model takes some 15 ms: ``stage`` (on the frame) only
+    notes the weights, and the first re-describing, on the worker, loads them."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import tracker_proc.describer as describer_module
+    from shared.weights import load_pretrained
+
+    loads: list[str] = []
+    real = describer_module.load_state
+
+    def load_state(model, tensors):
+        loads.append(threading.current_thread().name)
+        real(model, tensors)
+
+    monkeypatch.setattr(describer_module, "load_state", load_state)
+    pretrained = load_pretrained("alexnet3")
+    describer = describer_module.HotSwapDescriber("alexnet3", pretrained)
+    patches = np.random.default_rng(0).integers(0, 256, (2, 227, 227, 3), dtype=np.uint8)
+    before = describer.describe(patches)
+    new = {k: v + 0.05 for k, v in pretrained.items()}
+    assert describer.stage(new, 1, "new")
+    assert loads == []
+    with ThreadPoolExecutor(1, thread_name_prefix="redescribe") as worker:
+        staged = worker.submit(describer.describe_staged, patches).result()
+    assert len(loads) == 1 and loads[0].startswith("redescribe")
+    assert not np.allclose(staged, before, atol=1e-3)
+    describer.commit()
+    assert len(loads) == 1  # loaded once
+    np.testing.assert_allclose(describer.describe(patches), staged, atol=1e-6)
+    assert describer.swap(pretrained, 2, "back") and len(loads) == 2  # nothing re-described

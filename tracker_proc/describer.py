@@ -40,6 +40,7 @@ class HotSwapDescriber:
         self.version = 0
         self.digest = self._pretrained_digest
         self._staged: tuple[int, str] | None = None  # version, digest in the spare model
+        self._unloaded: Mapping[str, np.ndarray] | None = None  # staged, not in the spare yet
 
     def describe(self, patches: np.ndarray) -> np.ndarray:
         return describe(self.active, patches, self.device, precision=self.precision)
@@ -56,26 +57,36 @@ class HotSwapDescriber:
         return True
 
     def stage(self, tensors: Mapping[str, np.ndarray], version: int, digest: str) -> bool:
-        """Load ``tensors`` into the spare model, for :meth:`describe_staged` and then
+        """Stage ``tensors`` for the spare model, for :meth:`describe_staged` and then
         :meth:`commit`; the active weights stay in use meanwhile. Returns False, and stages
-        nothing, when they are the active weights already."""
+        nothing, when they are the active weights already. ``tensors`` must stay unchanged
+        until the commit."""
         if digest == self.digest:
             self.version = version
-            self._staged = None
+            self._staged = self._unloaded = None
             return False
-        load_state(self.spare, tensors)
+        # Loaded by the first describe_staged or the commit, whichever comes first: on the
+        # thread that re-describes a staged swap, that is off the frame's path.
+        self._unloaded = tensors
         self._staged = (version, digest)
         return True
 
     def describe_staged(self, patches: np.ndarray) -> np.ndarray:
         """Descriptors under the staged weights (any thread: the active model is not used)."""
+        self._load()
         return describe(self.spare, patches, self.device, precision=self.precision)
 
     def commit(self) -> None:
         """Put the staged weights in use: the two models are exchanged."""
         assert self._staged is not None, "nothing staged"
+        self._load()
         self.active, self.spare = self.spare, self.active
         (self.version, self.digest), self._staged = self._staged, None
+
+    def _load(self) -> None:
+        if self._unloaded is not None:
+            load_state(self.spare, self._unloaded)
+            self._unloaded = None
 
     def reset(self) -> bool:
         """Back to the pretrained weights (start of a sequence)."""

@@ -290,7 +290,7 @@ class SequenceRun:
                 if self._worker is None:
                     self._worker = (IdleWorker() if self._waits else
                                     ThreadPoolExecutor(1, thread_name_prefix="redescribe"))
-                with self.watch("stage"):  # loaded into the spare model, handed to the worker
+                with self.watch("stage"):  # noted for the spare model, handed to the worker
                     self._staged = StagedSwap(self.describer, self.tracker, weights, frame,
                                               self._worker)
                 if not self._staged.changed:  # the weights in use already
@@ -350,10 +350,14 @@ class SequenceRun:
         if staged is not None:
             entry["staged"] = staged
         self.report.swaps.append(entry)
+        # A swap's temporaries would fragment the heap: it is trimmed off the frame's path,
+        # in the loop's next wait or on the re-describing thread, idle now.
         if self._waits:
-            self._trim_due = frame  # off the frame's path: in the loop's next wait
+            self._trim_due = frame
+        elif isinstance(self._worker, ThreadPoolExecutor):
+            self._worker.submit(release_free_memory)
         else:
-            with self.watch("trim"):  # a swap's temporaries would fragment the heap
+            with self.watch("trim"):
                 self._trim()
 
     def _let_go(self) -> None:
