@@ -178,6 +178,47 @@ def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
     assert staged.commit() and describer.active_k == 5
 
 
+def test_kept_lasting_leaves_out_what_that_many_updates_could_push_out():
+    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
+    for f in range(1, 6):
+        frame(tr, f)  # two tracks, each remembering its last four patches
+    keys, _ = tr.kept()
+    assert len(keys) == 8
+    assert tr.kept(lasting=1)[0] == [k for i, k in enumerate(keys) if i % 4]  # oldest out
+    assert tr.kept(lasting=3)[0] == [keys[3], keys[7]]
+    assert tr.kept(lasting=4)[0] == []
+    frame(tr, 6, n=1)  # the second track missed: its patches stay, one more for the first
+    assert tr.kept(lasting=4)[0] == []
+    assert len(tr.kept(lasting=1)[0]) == 6
+
+
+def test_a_swap_due_later_redescribes_only_what_the_tracker_will_still_remember():
+    """Staged at frame 6, due at 10: four updates could push out every patch a memory of four
+    holds, so nothing is handed over at first; each frame hands over what is sure to stay."""
+    from tracker_proc.swap import IdleWorker
+
+    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
+    for f in range(1, 6):
+        frame(tr, f)
+    describer = FakeDescriber()
+    describer.release.set()
+    staged = StagedSwap(describer, tr, weights(5), 6, IdleWorker(), due=10)
+    assert staged.described == 0
+    handed = []
+    for f in range(6, 10):
+        frame(tr, f, n=2 if f < 8 else 1)  # the second track is missed on frames 8 and 9
+        staged.handover(f)
+        handed.append(staged.described)
+    # The first track: its newest patch each frame. The second: frames 6 and 7's, then the
+    # two it kept from before the stage, which its misses let stay.
+    assert handed == [2, 4, 6, 8]
+    assert staged.commit() and describer.active_k == 5
+    assert sum(describer.calls) == 8 == len(tr.kept()[0])  # eagerly: 8 kept + 6 new
+    for track in tr.live:
+        np.testing.assert_array_equal(track.memory.descriptors(),
+                                      np.tile(np.eye(DIM)[5], (len(track.memory), 1)))
+
+
 def test_an_abandoned_swap_drops_what_the_idle_worker_had_not_done():
     _, describer, worker, staged = _staged_on_an_idle_worker()
     staged.abandon()

@@ -261,14 +261,14 @@ class SequenceRun:
                 for sink in self.sinks:
                     sink.on_frame(view)
         if self._staged is not None:
-            self._staged.handover()  # what this frame added to the tracker's memory
+            self._staged.handover(frame)  # what this frame added to the tracker's memory
             worker = self._worker
-            if (self.link.mode == "deterministic" and isinstance(worker, IdleWorker)
+            if (self._staged.due is not None and isinstance(worker, IdleWorker)
                     and worker.pending):
                 # What the learner's waits left undone, spread over the frames until it is
                 # due (so the swap's own frame is not left all of it).
                 with watch("keep_pace"):
-                    worker.keep_pace(self._staged.frame + self.tracker.swap_spread - frame)
+                    worker.keep_pace(self._staged.due - frame)
         watch.lap(marked=swapped)
         return Frame(tracks, kept, swapped)
 
@@ -278,8 +278,8 @@ class SequenceRun:
         swap work was done (the frame is marked in ``frame_ms``)."""
         spread, worked = self.tracker.swap_spread, False
         staged = self._staged
-        if staged is not None and (frame >= staged.frame + spread if self.link.mode ==
-                                   "deterministic" else staged.ready()):
+        if staged is not None and (staged.ready() if staged.due is None else
+                                   frame >= staged.due):
             self._staged, worked = None, True
             with self.watch("swap"):  # what the worker has left, then the models exchanged
                 changed = staged.commit()
@@ -290,9 +290,12 @@ class SequenceRun:
                 if self._worker is None:
                     self._worker = (IdleWorker() if self._waits else
                                     ThreadPoolExecutor(1, thread_name_prefix="redescribe"))
+                # Deterministic: put in use ``spread`` frames on, so what the tracker will
+                # have forgotten by then is never re-described.
+                due = frame + spread if self.link.mode == "deterministic" else None
                 with self.watch("stage"):  # noted for the spare model, handed to the worker
                     self._staged = StagedSwap(self.describer, self.tracker, weights, frame,
-                                              self._worker)
+                                              self._worker, due)
                 if not self._staged.changed:  # the weights in use already
                     self._staged = None
                     self.link.applied(self.describer.version)

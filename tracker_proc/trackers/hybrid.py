@@ -454,14 +454,18 @@ class HybridTracker:
 
     # -- weights, results --------------------------------------------------------------------
 
-    def kept(self, after: int = 0) -> tuple[list[int], list[np.ndarray]]:
+    def kept(self, after: int = 0, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
         """Every remembered patch of the live tracks, in track then memory order: a weight swap
-        re-describes them all (every template averages them)."""
+        re-describes them all (every template averages them). An update remembers one patch
+        a track at most, the oldest forgotten first: after ``lasting`` more, a track still
+        remembers those of its patches that that many newer ones would not push out."""
         keys: list[int] = []
         patches: list[np.ndarray] = []
         for track in self.live:
-            for key, patch in zip(track.memory.keys, track.memory.patches, strict=True):
-                if key > after:
+            memory = track.memory
+            first = max(0, len(memory) + lasting - memory.patches.maxlen)
+            for i, (key, patch) in enumerate(zip(memory.keys, memory.patches, strict=True)):
+                if i >= first and key > after:
                     keys.append(key)
                     patches.append(patch)
         return keys, patches
