@@ -117,8 +117,9 @@ class HybridConfig:
     swap_spread: int = field(default=8, metadata={
         "help": "frames a weight swap is spread over: the tracker's memory is re-described "
                 "under the new weights in the background and they are put in use this many "
-                "frames after they came (deterministic; async: as soon as that is done), so "
-                "no frame waits on it; 0: at once, before the frame they came at"})
+                "frames after they came (async: then, or as soon after as that is done), so "
+                "no frame waits on it, and what the tracker forgets meanwhile is never "
+                "re-described; 0: at once, before the frame they came at"})
     share_descriptors: bool = field(default=False, metadata={
         "help": "send the learner the descriptors the tracker computed with each frame, so "
                 "that it builds its selective buffers from them (weights --lag frames older) "

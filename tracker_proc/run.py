@@ -263,7 +263,7 @@ class SequenceRun:
         if self._staged is not None:
             self._staged.handover(frame)  # what this frame added to the tracker's memory
             worker = self._worker
-            if (self._staged.due is not None and isinstance(worker, IdleWorker)
+            if (self.link.mode == "deterministic" and isinstance(worker, IdleWorker)
                     and worker.pending):
                 # What the learner's waits left undone, spread over the frames until it is
                 # due (so the swap's own frame is not left all of it).
@@ -277,9 +277,10 @@ class SequenceRun:
         newest weights taken, or swap them in at once (``swap_spread`` 0); returns whether any
         swap work was done (the frame is marked in ``frame_ms``)."""
         spread, worked = self.tracker.swap_spread, False
-        staged = self._staged
-        if staged is not None and (staged.ready() if staged.due is None else
-                                   frame >= staged.due):
+        staged, deterministic = self._staged, self.link.mode == "deterministic"
+        # Deterministic: at the frame it is due, whatever the worker has left; async: at the
+        # first frame from then on that the worker is ready by (the class's docstring).
+        if staged is not None and frame >= staged.due and (deterministic or staged.ready()):
             self._staged, worked = None, True
             with self.watch("swap"):  # what the worker has left, then the models exchanged
                 changed = staged.commit()
@@ -290,12 +291,11 @@ class SequenceRun:
                 if self._worker is None:
                     self._worker = (IdleWorker() if self._waits else
                                     ThreadPoolExecutor(1, thread_name_prefix="redescribe"))
-                # Deterministic: put in use ``spread`` frames on, so what the tracker will
-                # have forgotten by then is never re-described.
-                due = frame + spread if self.link.mode == "deterministic" else None
+                # Due ``spread`` frames on: what the tracker will have forgotten by then is
+                # never re-described.
                 with self.watch("stage"):  # noted for the spare model, handed to the worker
                     self._staged = StagedSwap(self.describer, self.tracker, weights, frame,
-                                              self._worker, due)
+                                              self._worker, due=frame + spread)
                 if not self._staged.changed:  # the weights in use already
                     self._staged = None
                     self.link.applied(self.describer.version)

@@ -6,20 +6,21 @@ once, once that is done.
 Re-describing a tracker's memory (the hybrid tracker keeps 8 patches a track) costs more than
 describing a frame's detections; done at once it stalled the frame of every swap. A worker does
 it while the frame loop waits or has time to spare, and the loop only ever hands it work, never
-waits on it, until the swap is due. What the tracker keeps is handed over in fixed batches
-(what it kept when the weights came, then each frame's new patches), so the descriptors do not
-depend on the worker's timing:
+waits on it, until the swap is due. A swap staged at frame *f* is due at frame *f* +
+``spread``, and only what the tracker will still keep then is re-described: each frame hands
+the worker, in one batch, the patches that the updates left before the swap is due cannot
+push out of the memory (a track matched on every frame of a spread as long as its memory has
+forgotten all it kept when the weights came; on PETS09 that is 40% less re-describing than
+everything kept then and since). The batches are a function of the tracker's state, so the
+descriptors do not depend on the worker's timing:
 
-- deterministic mode: a swap staged at frame *f* is put in use at frame *f* + ``spread``, the
-  loop waiting there for whatever the worker has left, so the results stay a pure function of
-  the inputs. Only what the tracker will still keep then is re-described: each frame hands
-  over the patches that the updates left before it cannot push out of the memory (a track
-  matched on every frame of the spread has forgotten all it kept when the weights came);
-  on PETS09 that is 40% less re-describing than everything kept then and since;
-- async mode: at the first frame boundary after the worker has described the memory and every
-  frame's patches but the last frame's, which the loop then waits for (a frame's patches, a
-  frame's describing at most). Waiting for the worker to be done with everything would never
-  end while frames come faster than it describes: each frame hands it more.
+- deterministic mode: the swap is put in use at the frame it is due, the loop waiting there
+  for whatever the worker has left, so the results stay a pure function of the inputs;
+- async mode: at the first frame boundary, from the one it is due on, after the worker has
+  described everything handed over but the last frame's patches, which the loop then waits
+  for (a frame's patches, a frame's describing at most). Waiting for the worker to be done
+  with everything would never end while frames come faster than it describes: each frame
+  hands it more.
 
 Where the loop waits, the worker is an :class:`IdleWorker`: the frame loop itself, describing
 while it waits for a deterministic learner's acknowledgement, or for a paced source's
@@ -54,6 +55,8 @@ class StagedSwap:
     weights : the new weights
     frame : the frame they were staged before
     worker : a one-thread executor the descriptions run on, or an :class:`IdleWorker`
+    due : the frame the swap will be put in use at, at the earliest; None: at once, so
+        everything the tracker keeps is handed over now
     """
 
     def __init__(self, describer: HotSwapDescriber, tracker: OnlineTracker, weights: Weights,
