@@ -154,17 +154,18 @@ def test_a_result_asked_for_first_finishes_the_jobs_queued_before_it():
     assert first.done() and clock.now == pytest.approx(0.06)
 
 
-def _staged_on_an_idle_worker():
-    """Weights 5 staged at frame 4 on an idle worker, three frames' patches kept."""
+def _staged_on_an_idle_worker(at: int = 4, due: int | None = None):
+    """Weights 5 staged at frame ``at`` on an idle worker, the patches of the frames before
+    it kept (a memory of four)."""
     from tracker_proc.swap import IdleWorker
 
     tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
-    for f in range(1, 4):
+    for f in range(1, at):
         frame(tr, f)
     describer = FakeDescriber()
     describer.release.set()
     worker = IdleWorker()
-    return tr, describer, worker, StagedSwap(describer, tr, weights(5), 4, worker)
+    return tr, describer, worker, StagedSwap(describer, tr, weights(5), at, worker, due)
 
 
 def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
@@ -195,14 +196,7 @@ def test_kept_lasting_leaves_out_what_that_many_updates_could_push_out():
 def test_a_swap_due_later_redescribes_only_what_the_tracker_will_still_remember():
     """Staged at frame 6, due at 10: four updates could push out every patch a memory of four
     holds, so nothing is handed over at first; each frame hands over what is sure to stay."""
-    from tracker_proc.swap import IdleWorker
-
-    tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
-    for f in range(1, 6):
-        frame(tr, f)
-    describer = FakeDescriber()
-    describer.release.set()
-    staged = StagedSwap(describer, tr, weights(5), 6, IdleWorker(), due=10)
+    tr, describer, _, staged = _staged_on_an_idle_worker(at=6, due=10)
     assert staged.described == 0
     handed = []
     for f in range(6, 10):

@@ -173,11 +173,11 @@ class IdleWorker:
         """Whether anything submitted is not done."""
         return bool(self._queue)
 
-    def work_once(self) -> bool:
-        """Describe the next ``slice_items`` items of the queue; returns whether any are left."""
+    def work_once(self) -> None:
+        """Describe the next ``slice_items`` items of the queue (:attr:`pending` says whether
+        any are left)."""
         if self._queue:
             self._slice(self._queue[0], self.slice_items)
-        return bool(self._queue)
 
     def keep_pace(self, frames: int) -> int:
         """Describe a ``frames``-th of what is queued (in whole ``work_once`` slices), so that
