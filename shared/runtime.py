@@ -8,6 +8,7 @@ import os
 import platform
 
 import torch
+from threadpoolctl import threadpool_limits
 
 from shared.models import resolve_device
 
@@ -30,16 +31,34 @@ def configure_torch(device: str, threads: int, seed: int, share: bool = True,
     count on the same machine; a different count may change float sums in the last bits.
     ``deterministic=False`` sets the threads only: the library in a user's process leaves its
     seeds and kernels alone where nothing asked for repeatability (async mode).
+
+    The BLAS libraries loaded by then (numpy's, scipy's and OpenCV's OpenBLAS, or MKL) run on
+    the calling thread only (:func:`limit_blas`).
     """
     cores = os.cpu_count() or 2
     n = threads if threads > 0 else max(1, cores // 2 if share else cores)
     torch.set_num_threads(n)
+    limit_blas()
     if deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
         torch.manual_seed(seed)
         torch.use_deterministic_algorithms(True, warn_only=False)
         torch.backends.cudnn.benchmark = False
     return resolve_device(device)
+
+
+def limit_blas() -> None:
+    """Make the BLAS libraries loaded in this process compute on the calling thread only.
+
+    The CNN owns the cores. What numpy hands BLAS here is small (a frame's detections against a
+    tracker's memory of 9216-d descriptors: about 10 MFLOP), but large enough for OpenBLAS to
+    split over every core, and its threads then spin waiting for more work for a while after
+    each call, on the cores the CNN is describing on: on PETS09 the frames with the most tracks
+    described at half speed, and the no-learning p99 frame took 3.3x the median (1.4x with one
+    BLAS thread; README, performance). It also keeps the products' bits from depending on the
+    machine's core count: OpenBLAS rounds some shapes differently on two threads than on one.
+    """
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def release_free_memory() -> None:

@@ -1,11 +1,20 @@
-"""Process-wide settings: the float platform a run names, and the precision ``auto`` picks."""
+"""Process-wide settings: the float platform a run names, the precision ``auto`` picks, and
+the BLAS threads."""
 
 from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from shared import runtime
 from shared.runtime import float_platform
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("key", ["torch", "machine", "cpu_capability", "device"])
@@ -33,3 +42,25 @@ def test_a_onednn_cap_below_bf16_means_no_bf16_units(monkeypatch):
     for cap in ("AVX2", "AVX512_CORE"):
         monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
         assert runtime.cpu_bf16_units() == []
+
+
+def test_the_processes_run_blas_on_the_calling_thread_only():
+    # In a process of its own, importing what the tracker and learner processes import (their
+    # BLAS libraries loaded as in a run), asked for two BLAS threads by the environment.
+    code = (
+        "import json, tracker_proc.__main__, learner_proc.__main__\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from shared.runtime import configure_torch\n"
+        "def blas():\n"
+        "    return [i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas']\n"
+        "before = blas()\n"
+        "configure_torch('cpu', 0, 0)\n"
+        "print(json.dumps([before, blas()]))\n")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="2", PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=120)
+    before, after = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(after) >= 2  # numpy's and scipy's own copies at least
+    if (os.cpu_count() or 1) >= 2:
+        assert max(before) == 2  # what the limit has to undo
+    assert after == [1] * len(after)
