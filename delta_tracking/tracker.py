@@ -178,8 +178,8 @@ class Tracker:
         from tracker_proc.run import SequenceRun
         from tracker_proc.trackers import shares_descriptors
 
-        # As the tracker process does: threads (half the cores beside a learner), and in
-        # deterministic mode seeds and deterministic kernels, for this whole process.
+        # As the tracker process does: threads (half the cores beside a learner; BLAS on one),
+        # and in deterministic mode seeds and deterministic kernels, for this whole process.
         dev = configure_torch(self.device, self.threads, self.seed, share=self.learning,
                               deterministic=self.mode == "deterministic")
         precision, _ = resolve_precision(self.precision, dev)
