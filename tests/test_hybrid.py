@@ -447,8 +447,8 @@ def test_redescribe_recomputes_every_remembered_descriptor():
 
 
 def test_kept_patches_come_back_by_key():
-    """What a weight swap makes stale, named by keys that grow: ``after`` gives what came
-    since; a refresh replaces by key and leaves the others as they were."""
+    """What a weight swap makes stale, named by keys that grow with every patch kept; a
+    refresh replaces by key and leaves the others as they were."""
     tr = HybridTracker(HybridConfig(memory=2), frame_rate=10)
     for f in range(1, 4):
         _frame(tr, f, [(0, 100, 50), (1, 300, 50)])
@@ -456,7 +456,7 @@ def test_kept_patches_come_back_by_key():
     assert len(keys) == len(patches) == 4 and len(set(keys)) == 4
     last = max(keys)
     _frame(tr, 4, [(0, 100, 50), (1, 300, 50)])
-    new, _ = tr.kept(after=last)
+    new = [k for k in tr.kept()[0] if k not in keys]
     assert len(new) == 2 and min(new) > last
     tr.refresh({new[0]: _desc(7)})  # track 0's newest patch only
     mem = tr.live[0].memory

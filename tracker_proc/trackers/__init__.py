@@ -77,12 +77,12 @@ class OnlineTracker(Protocol):
         ``[0, 1]`` for none)."""
         ...
 
-    def kept(self, after: int = 0, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
+    def kept(self, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
         """The keys and patches of every descriptor the tracker keeps to compare detections
-        with, those of keys above ``after`` only: what a weight swap makes stale. Keys grow
-        with every patch kept, so ``after`` the largest key seen names what came since.
-        ``lasting``: only those it will still keep after that many more updates, whatever
-        they bring (what a swap put in use then needs re-described)."""
+        with: what a weight swap makes stale. A key names one kept patch for as long as it is
+        kept (keys grow with every patch kept). ``lasting``: only those it will still keep
+        after that many more updates, whatever they bring (what a swap put in use then needs
+        re-described)."""
         ...
 
     def refresh(self, descriptors: Mapping[int, np.ndarray]) -> None:

@@ -454,7 +454,7 @@ class HybridTracker:
 
     # -- weights, results --------------------------------------------------------------------
 
-    def kept(self, after: int = 0, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
+    def kept(self, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
         """Every remembered patch of the live tracks, in track then memory order: a weight swap
         re-describes them all (every template averages them). An update remembers one patch
         a track at most, the oldest forgotten first: after ``lasting`` more, a track still
@@ -465,7 +465,7 @@ class HybridTracker:
             memory = track.memory
             first = max(0, len(memory) + lasting - memory.patches.maxlen)
             for i, (key, patch) in enumerate(zip(memory.keys, memory.patches, strict=True)):
-                if i >= first and key > after:
+                if i >= first:
                     keys.append(key)
                     patches.append(patch)
         return keys, patches

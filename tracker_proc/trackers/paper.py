@@ -120,10 +120,10 @@ class PaperTracker:
         self.live = survivors
         return frame_tracks(len(boxes), online, ids, [cost[t, d] for t, d in matches])
 
-    def kept(self, after: int = 0, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
+    def kept(self, lasting: int = 0) -> tuple[list[int], list[np.ndarray]]:
         """Each live track's last patch, what it is compared with, in track order (none with
         ``lasting``: the next match replaces it)."""
-        live = [t for t in self.live if t.key > after] if not lasting else []
+        live = self.live if not lasting else []
         return [t.key for t in live], [t.patch for t in live]
 
     def refresh(self, descriptors: Mapping[int, np.ndarray]) -> None:
