@@ -57,10 +57,10 @@ def test_a_staged_swap_redescribes_everything_kept_then_and_since():
         frame(tr, f)
     describer = FakeDescriber()
     with ThreadPoolExecutor(1) as worker:
-        staged = StagedSwap(describer, tr, weights(5), 4, worker)
+        staged = StagedSwap(describer, tr, weights(5), 4, worker, due=4)
         assert staged.changed and not staged.ready()  # the worker is held
         frame(tr, 4)  # the old weights stay in use meanwhile
-        staged.handover()  # this frame's two new patches
+        staged.handover(4)  # this frame's two new patches
         assert describer.active_k == 0
         describer.release.set()
         assert staged.commit()
@@ -82,16 +82,16 @@ def test_an_async_swap_is_ready_with_only_the_last_frames_patches_left():
     describer = FakeDescriber()
     describer.release.set()
     with ThreadPoolExecutor(1) as worker:
-        staged = StagedSwap(describer, tr, weights(5), 4, worker)
+        staged = StagedSwap(describer, tr, weights(5), 4, worker, due=4)
         frame(tr, 4)
-        staged.handover()
+        staged.handover(4)
         worker.submit(lambda: None).result()  # the memory and frame 4's patches are described
         describer.release.clear()
         frame(tr, 5)
-        staged.handover()  # held in the worker
+        staged.handover(5)  # held in the worker
         assert staged.ready()
         frame(tr, 6)
-        staged.handover()
+        staged.handover(6)
         assert not staged.ready()  # frame 5's patches are not the last frame's any more
         describer.release.set()
         assert staged.commit()
@@ -105,7 +105,7 @@ def test_weights_already_in_use_stage_nothing():
     frame(tr, 1)
     describer = FakeDescriber()
     with ThreadPoolExecutor(1) as worker:
-        staged = StagedSwap(describer, tr, weights(0), 2, worker)
+        staged = StagedSwap(describer, tr, weights(0), 2, worker, due=2)
         assert not staged.changed and staged.ready() and not staged.commit()
     assert describer.calls == []
 
@@ -155,8 +155,9 @@ def test_a_result_asked_for_first_finishes_the_jobs_queued_before_it():
 
 
 def _staged_on_an_idle_worker(at: int = 4, due: int | None = None):
-    """Weights 5 staged at frame ``at`` on an idle worker, the patches of the frames before
-    it kept (a memory of four)."""
+    """Weights 5 staged at frame ``at`` on an idle worker, due at ``due`` (default: ``at``,
+    so everything kept is handed over at once), the patches of the frames before it kept (a
+    memory of four)."""
     from tracker_proc.swap import IdleWorker
 
     tr = HybridTracker(HybridConfig(memory=4), frame_rate=10)
@@ -165,13 +166,14 @@ def _staged_on_an_idle_worker(at: int = 4, due: int | None = None):
     describer = FakeDescriber()
     describer.release.set()
     worker = IdleWorker()
-    return tr, describer, worker, StagedSwap(describer, tr, weights(5), at, worker, due)
+    staged = StagedSwap(describer, tr, weights(5), at, worker, due=at if due is None else due)
+    return tr, describer, worker, staged
 
 
 def test_a_staged_swap_on_an_idle_worker_waits_for_the_loops_idle_time():
     tr, describer, worker, staged = _staged_on_an_idle_worker()
     frame(tr, 4)
-    staged.handover()
+    staged.handover(4)
     assert not staged.ready() and describer.calls == []  # the loop was never idle
     worker.work_for(60.0)
     assert staged.ready() and describer.calls[0] == 1  # the first slice measures one patch

@@ -55,13 +55,12 @@ class StagedSwap:
     weights : the new weights
     frame : the frame they were staged before
     worker : a one-thread executor the descriptions run on, or an :class:`IdleWorker`
-    due : the frame the swap will be put in use at, at the earliest; None: at once, so
-        everything the tracker keeps is handed over now
+    due : the frame the swap will be put in use at, at the earliest (``frame``: everything
+        the tracker keeps is handed over now)
     """
 
     def __init__(self, describer: HotSwapDescriber, tracker: OnlineTracker, weights: Weights,
-                 frame: int, worker: ThreadPoolExecutor | IdleWorker,
-                 due: int | None = None) -> None:
+                 frame: int, worker: ThreadPoolExecutor | IdleWorker, due: int) -> None:
         self.describer, self.tracker, self.weights = describer, tracker, weights
         self.frame, self.due = frame, due
         self.changed = describer.stage(weights.tensors, weights.version, weights.digest)
@@ -71,19 +70,19 @@ class StagedSwap:
         self.described = 0  # patches handed to the worker
         self._hand(frame - 1)
 
-    def handover(self, frame: int | None = None) -> None:
+    def handover(self, frame: int) -> None:
         """Hand the worker what the tracker kept since the last handover (call after each
         frame's association, ``frame`` the frame associated)."""
         self._hand(frame)
 
     def _hand(self, frame: int | None) -> None:
-        """With a ``due`` frame, only what the tracker will still keep then, whatever the
-        updates until then bring (:meth:`OnlineTracker.kept`'s ``lasting``): a track matched
+        """Only what the tracker will still keep when the swap is due, whatever the updates
+        until then bring (:meth:`OnlineTracker.kept`'s ``lasting``): a track matched
         on every frame of a spread as long as its memory has forgotten every patch it kept when
         the weights came by the time they are put in use, and those need no re-describing."""
         if not self.changed:
             return
-        lasting = 0 if self.due is None or frame is None else max(0, self.due - frame - 1)
+        lasting = 0 if frame is None else max(0, self.due - frame - 1)
         keys, patches = self.tracker.kept(lasting=lasting)
         new = [i for i, k in enumerate(keys) if k not in self._handed]
         if new:
