@@ -2,15 +2,17 @@
 ../shared/data; not a test), and with ``--peers`` against maintained peer trackers.
 
     .venv/bin/python benchmarks/bench_trackers.py [--seq DIR] [--ablations] [--only ROW ...]
+        [--precision auto|fp32|bf16]
     .venv/bin/python benchmarks/bench_trackers.py --peers [--seq DIR] [--suite DIR]
         [--cases CASE ...] [--peers-python PY] [--post raw LI GSI LI@30 GSI@30]
         [--only ROW ...] [--max-frames N] [--reuse] [--json FILE]
 
 Every own row is one deterministic ``launch.py`` run at default flags apart from the row's
-own. It prints MOTA, IDF1, HOTA, IDSW, FP, FN, frames/s and the association's share of the
-tracker's own frame time; ``--ablations`` adds hybrid rows with one component switched off
-each, with and without learning. Timings depend on the machine and its load (the CPU is
-printed): compare rows of one run only.
+own (and ``--precision``, if given: the README's tables are fp32, which ``auto`` does not pick
+on a CPU with bf16 units). It prints MOTA, IDF1, HOTA, IDSW, FP, FN, frames/s and the
+association's share of the tracker's own frame time; ``--ablations`` adds hybrid rows with one
+component switched off each, with and without learning. Timings depend on the machine and its
+load (the CPU is printed): compare rows of one run only.
 
 ``--peers`` prints, for ``--seq`` and with ``--suite`` every sequence that
 ``benchmarks/variants.py`` wrote there (``--cases`` picks some), one table: the hybrid
@@ -53,6 +55,7 @@ from speed import cpu_model
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from shared.runtime import PRECISIONS  # noqa: E402
 from tracker_proc.metrics import evaluate  # noqa: E402
 from tracker_proc.motformat import read_mot_file  # noqa: E402
 from tracker_proc.sources.folder import load_sequence  # noqa: E402
@@ -198,7 +201,8 @@ def sequence_rows(seq_dir: Path, args: argparse.Namespace) -> list[dict]:
         for j, (label, flags) in enumerate(own.items()):
             if args.only and not any(o in label for o in args.only):
                 continue
-            res = own_run(src, out / f"own{i}-{j}", flags, args.max_frames, args.reuse)
+            res = own_run(src, out / f"own{i}-{j}", flags + args.own_flags, args.max_frames,
+                          args.reuse)
             rep = json.loads(res.with_suffix(".run.json").read_text())
             if rep.get("learner"):  # how much it learned: README's "steps"
                 label = f"{label} ({rep['learner']['batches']} steps, {rep['precision']})"
@@ -295,6 +299,8 @@ def main() -> int:
     p.add_argument("--seq", type=Path, default=DEFAULT_SEQ)
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench-trackers")
     p.add_argument("--ablations", action="store_true")
+    p.add_argument("--precision", choices=PRECISIONS, help="the own rows' --precision "
+                                                          "(default: launch.py's)")
     p.add_argument("--only", nargs="+", metavar="ROW", help="rows whose label contains one "
                                                              "of these strings")
     peers = p.add_argument_group("peers")
@@ -313,6 +319,7 @@ def main() -> int:
                             "--max-frames) instead of running again")
     peers.add_argument("--json", type=Path, help="also write every row to this file")
     args = p.parse_args()
+    args.own_flags = ["--precision", args.precision] if args.precision else []
     if not (args.seq / "det" / "det.txt").exists():
         print(f"no sequence at {args.seq}", file=sys.stderr)
         return 2
@@ -330,7 +337,8 @@ def main() -> int:
     print("| run | MOTA | IDF1 | HOTA | IDSW | FP | FN | frames/s | associate / frame |")
     print("|---|---|---|---|---|---|---|---|---|")
     for i, (label, flags) in enumerate(rows.items()):
-        print(row(label, run(args.seq, args.out / f"row{i}", flags)), flush=True)
+        print(row(label, run(args.seq, args.out / f"row{i}", flags + args.own_flags)),
+              flush=True)
     return 0
 
 

@@ -69,3 +69,27 @@ def test_peers_get_corner_boxes_and_only_the_options_they_take():
     assert peers.options("botsort", 7.0) == {"frame_rate": 7.0, "use_embeddings": False}
     assert peers.options("ocsort", 7.0) == {}
     assert peers.options("deepocsort", 7.0) == {"use_embeddings": False}
+
+
+def test_precision_reaches_every_own_run(tmp_path, monkeypatch):
+    seq = tmp_path / "SEQ"
+    (seq / "det").mkdir(parents=True)
+    np.savetxt(seq / "det" / "det.txt", _det([0.9]), delimiter=",", fmt="%.3f")
+    flags_run = []
+
+    def fake_run(seq_dir, out, flags, name=None):
+        flags_run.append(flags)
+        return {"metrics": dict.fromkeys(("MOTA", "IDF1", "HOTA", "IDSW", "FP", "FN"), 0),
+                "frame_ms": {}, "stage_ms": {}, "fps": 0.0}
+
+    monkeypatch.setattr(bench, "run", fake_run)
+    monkeypatch.setattr(sys, "argv", ["bench_trackers.py", "--seq", str(seq), "--out",
+                                      str(tmp_path / "out"), "--precision", "fp32"])
+    assert bench.main() == 0
+    assert len(flags_run) == len(bench.ROWS)
+    assert all(f[-2:] == ["--precision", "fp32"] for f in flags_run)
+    flags_run.clear()
+    monkeypatch.setattr(sys, "argv", ["bench_trackers.py", "--seq", str(seq), "--out",
+                                      str(tmp_path / "out")])
+    assert bench.main() == 0
+    assert not any("--precision" in f for f in flags_run)  # launch.py's own default
